@@ -1,0 +1,26 @@
+"""One module per method family.
+
+``ALGORITHMS`` maps the suite's method names to ``"module:PROFILES_ATTRIBUTE"`` (imported lazily), so one module can
+serve two configurations (MSG and MSG + HER).
+"""
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+ALGORITHMS: dict[str, str] = {
+    "gcbc": "algos.gcbc:PROFILES",
+    "qrl": "algos.qrl:PROFILES",
+    "crl": "algos.crl:PROFILES",
+    "msg": "algos.msg:PROFILES",
+    "msg_her": "algos.msg:HER_PROFILES",
+}
+
+
+def get(name: str) -> tuple[ModuleType, dict]:
+    """``(module, profiles)`` of algorithm ``name``; an unknown name is an error listing the valid ones."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; valid: {', '.join(sorted(ALGORITHMS))}")
+    module_name, attribute = ALGORITHMS[name].split(":")
+    module = importlib.import_module(module_name)
+    return module, getattr(module, attribute)

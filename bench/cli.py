@@ -1,0 +1,131 @@
+"""``python -m bench`` / ``gcrl-bench``: build datasets, train one run, sweep a suite, report, benchmark."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _cmd_build(args) -> int:
+    from bench import datasets
+    from bench.config import check_profile
+
+    mazes = args.maze or ["umaze", "medium", "large"]
+    for maze in mazes:
+        size = datasets.parse_size(args.size) if args.size else datasets.PROFILE_SIZES[check_profile(args.profile)][maze]
+        name = datasets.dataset_name(maze, size, args.seed)
+        if not args.force and datasets._hdf5_path(name, args.root).exists():
+            print(f"{name}: already built (use --force to rebuild)")
+            continue
+        manifest = datasets.build(maze, size, args.seed, root=args.root, force=True,
+                                  reference_episodes=args.reference_episodes)
+        print(f"{name}: {manifest['episodes']} episodes, {manifest['generation_steps_per_s']:.0f} steps/s, "
+              f"local refs {manifest['reference_scores']['local']['min']:.1f} / "
+              f"{manifest['reference_scores']['local']['max']:.1f}")
+    return 0
+
+
+def _cmd_train(args) -> int:
+    from bench import config, datasets, train
+
+    cfg = config.resolve(args.algo, args.maze, args.profile, args.seed, args.set or [])
+    datasets.ensure(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]), root=cfg["dataset"]["root"])
+    out = Path(args.out) if args.out else Path("results/scratch") / f"{args.algo}-{args.maze}-{args.profile}-seed{args.seed}.json"
+    record = train.run(cfg, out, quiet=args.quiet)
+    summary = {p: {k: v for k, v in m.items() if not isinstance(v, list)} for p, m in record["metrics"].items()}
+    print(json.dumps({"status": record["status"], "record": str(out), "failure": record["failure"],
+                      "wall_time_s": round(record["wall_time_s"], 1), "metrics": summary}, indent=1))
+    return 0 if record["status"] == "ok" else 1
+
+
+def _cmd_list(args) -> int:
+    import algos
+    from bench.mazes import MAZES
+    from bench.evaluate import PROTOCOLS
+
+    print("algorithms:", ", ".join(algos.ALGORITHMS))
+    print("mazes:", ", ".join(MAZES))
+    print("protocols:", ", ".join(PROTOCOLS))
+    print("profiles: paper, quick, smoke")
+    return 0
+
+
+def _cmd_perf(args) -> int:
+    from bench.perf import main as perf_main
+
+    return perf_main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bench", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    build = sub.add_parser("build", help="generate maze datasets (D4RL maze2d recipe) as Minari datasets")
+    build.add_argument("--maze", action="append", choices=["umaze", "medium", "large"],
+                       help="maze to build (repeatable; default: all three)")
+    build.add_argument("--size", help="transitions, e.g. 30k or 1M (default: the profile's size)")
+    build.add_argument("--profile", default="quick", help="profile whose dataset sizes to use (paper, quick, smoke)")
+    build.add_argument("--seed", type=int, default=0)
+    build.add_argument("--root", help="datasets root (default: ./datasets or $GCRL_DATASETS)")
+    build.add_argument("--reference-episodes", type=int, default=100)
+    build.add_argument("--force", action="store_true", help="rebuild even if it exists")
+    build.set_defaults(func=_cmd_build)
+
+    train = sub.add_parser("train", help="train and evaluate one run, write its record")
+    train.add_argument("--algo", required=True)
+    train.add_argument("--maze", required=True)
+    train.add_argument("--profile", default="quick")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--set", action="append", metavar="KEY=VALUE", help="dotted config override (repeatable)")
+    train.add_argument("--out", help="record path (default results/scratch/...)")
+    train.add_argument("--quiet", action="store_true")
+    train.set_defaults(func=_cmd_train)
+
+    listing = sub.add_parser("list", help="list algorithms, mazes, protocols, profiles")
+    listing.set_defaults(func=_cmd_list)
+
+    try:
+        from bench import runner
+
+        sweep = sub.add_parser("sweep", help="run a suite over seeds (resumable) and write its report")
+        runner.add_arguments(sweep)
+        sweep.set_defaults(func=runner.main)
+    except ImportError:
+        pass
+    try:
+        from bench import report
+
+        rep = sub.add_parser("report", help="regenerate a suite's CSV + Markdown report from its records")
+        report.add_arguments(rep)
+        rep.set_defaults(func=report.main)
+    except ImportError:
+        pass
+
+    perf = sub.add_parser("perf", help="throughput benchmarks, written to results/perf.md")
+    perf.add_argument("--only", action="append", help="benchmark group(s) to run")
+    perf.add_argument("--full", action="store_true", help="include paper-scale configs (slow on CPU)")
+    perf.add_argument("--out", default="results/perf.md")
+    perf.set_defaults(func=_cmd_perf)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, KeyError) as error:
+        message = error.args[0] if error.args else str(error)
+        print(f"error: {message}", file=sys.stderr)
+        return 2
+    except Exception as error:
+        from bench.datasets import DatasetError
+
+        if isinstance(error, DatasetError):
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

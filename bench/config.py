@@ -1,0 +1,107 @@
+"""The suite's one config system: plain nested dicts, an algorithm profile over the shared base, dotted overrides.
+
+``resolve("qrl", "large", "quick", seed=1, overrides=["train.steps=5000", "model.hidden=[128,128]"])`` gives the
+resolved config every run saves in its record. Paper hyperparameters live only in each algorithm's ``PROFILES``.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from typing import Any, Iterable
+
+import algos
+from bench.datasets import PROFILE_SIZES
+from bench.mazes import MAZES, get_maze
+
+SCHEMA_VERSION = 1
+PROFILES = ("paper", "quick", "smoke")
+
+# Shared defaults per profile; an algorithm's profile is merged over these.
+_EVAL_EPISODES = {"paper": 500, "quick": 500, "smoke": 10}
+_CURVE_EPISODES = {"paper": 100, "quick": 50, "smoke": 5}
+
+
+def base_config(profile: str) -> dict:
+    return {
+        "schema": SCHEMA_VERSION,
+        "device": "cpu",
+        "threads": 1,
+        "dataset": {"size": None, "seed": 0, "root": None},
+        "train": {"steps": 1000, "batch_size": 256, "eval_every": 0, "log_every": 100, "checkpoint_every": 0},
+        "sampler": {"goals": {}, "success_radius": 0.45},
+        "eval": {"protocols": ["single_goal", "multi_goal"], "episodes": _EVAL_EPISODES[profile],
+                 "curve_episodes": _CURVE_EPISODES[profile], "seed": 10_000},
+        "logger": {"backend": "csv"},
+    }
+
+
+def check_profile(profile: str) -> str:
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
+    return profile
+
+
+def deep_merge(base: dict, update: dict) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def parse_value(text: str) -> Any:
+    """JSON literals (numbers, true/false/null, lists, objects); anything else is a string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+# Sub-trees whose keys are free-form (new entries allowed from the command line).
+_OPEN_KEYS = {("sampler", "goals")}
+
+
+def apply_override(cfg: dict, assignment: str) -> None:
+    if "=" not in assignment:
+        raise ValueError(f"override {assignment!r} must look like key.sub=value")
+    dotted, text = assignment.split("=", 1)
+    path = dotted.strip().split(".")
+    node = cfg
+    for depth, key in enumerate(path[:-1]):
+        if not isinstance(node, dict) or key not in node:
+            where = ".".join(path[:depth]) or "<top>"
+            valid = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a section)"
+            raise KeyError(f"unknown config key {dotted!r}: {key!r} is not in {where}; valid: {valid}")
+        node = node[key]
+        if not isinstance(node, dict):
+            raise KeyError(f"unknown config key {dotted!r}: {'.'.join(path[:depth + 1])} is a value, not a section")
+    last = path[-1]
+    if last not in node and tuple(path[:-1]) not in _OPEN_KEYS:
+        where = ".".join(path[:-1]) or "<top>"
+        raise KeyError(f"unknown config key {dotted!r}: {last!r} is not in {where}; valid: {', '.join(sorted(node))}")
+    node[last] = parse_value(text)
+
+
+def resolve(algo: str, maze: str, profile: str, seed: int = 0, overrides: Iterable[str] = ()) -> dict:
+    """The full config of one run (algorithm profile over the shared base, then the overrides)."""
+    _, profiles = algos.get(algo)
+    get_maze(maze)
+    check_profile(profile)
+    if profile not in profiles:
+        raise ValueError(f"algorithm {algo!r} has no profile {profile!r}; valid: {', '.join(profiles)}")
+    cfg = deep_merge(base_config(profile), profiles[profile])
+    cfg.update({"algo": algo, "maze": maze, "profile": profile, "seed": int(seed)})
+    cfg["dataset"]["size"] = cfg["dataset"]["size"] or PROFILE_SIZES[profile][maze]
+    for assignment in overrides:
+        apply_override(cfg, assignment)
+    if cfg["maze"] not in MAZES:
+        raise ValueError(f"unknown maze {cfg['maze']!r}; valid: {', '.join(MAZES)}")
+    return cfg
+
+
+def config_hash(cfg: dict) -> str:
+    """A stable hash of the resolved config (what identifies a finished run)."""
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:16]

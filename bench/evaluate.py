@@ -1,0 +1,143 @@
+"""Evaluation protocols on batched PointMaze episodes.
+
+1. ``single_goal`` (D4RL maze2d): the maze's fixed goal cell, random start, the maze's horizon, no early
+   termination; return = steps within the success radius; normalized score 100·(R − min)/(max − min) with D4RL's
+   published references and with the locally measured random/expert references.
+2. ``multi_goal`` (Diffuser's multi2d): a random goal cell per episode (±0.1 noise), goal state [gx, gy, 0, 0],
+   same horizons and normalisation.
+3. ``ogbench_tasks``: OGBench's 5 fixed (start → goal) tasks, success = the goal reached within the horizon
+   (the episode would have terminated there; running on changes nothing), deterministic actions.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from bench.envs import PointMazeBatchEnv, Task
+from bench.mazes import WaypointController, get_maze
+
+PROTOCOLS = ("single_goal", "multi_goal", "ogbench_tasks")
+REFERENCE_SEED = 123  # Minari's first reset seed for reference scores
+MAX_BATCH = 500
+
+
+def check_protocol(name: str) -> str:
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown evaluation protocol {name!r}; valid: {', '.join(PROTOCOLS)}")
+    return name
+
+
+class ExpertController(nn.Module):
+    """The noise-free D4RL waypoint controller, one per batched episode (numpy; the honest upper anchor)."""
+
+    def __init__(self, maze: str):
+        super().__init__()
+        self.maze = maze
+        self.controllers: list[WaypointController] = []
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        obs, goals = observation.cpu().numpy().astype(np.float64), goal.cpu().numpy().astype(np.float64)
+        while len(self.controllers) < len(obs):
+            self.controllers.append(WaypointController(self.maze, jitter=False))
+        actions = np.stack([c(o, g[:2]) for c, o, g in zip(self.controllers, obs, goals)])
+        return torch.as_tensor(actions, dtype=torch.float32, device=observation.device)
+
+
+class RandomController(nn.Module):
+    """Uniform random actions in [−1, 1] (the lower anchor)."""
+
+    def __init__(self, seed: int = 0):
+        super().__init__()
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        action = torch.rand(observation.shape[0], 2, generator=self.generator) * 2 - 1
+        return action.to(observation.device)
+
+
+def as_policy(module: nn.Module) -> TensorDictModule:
+    return TensorDictModule(module, in_keys=["observation", "goal"], out_keys=["action"])
+
+
+def expert_policy(maze: str) -> TensorDictModule:
+    return as_policy(ExpertController(maze))
+
+
+def random_policy(seed: int = 0) -> TensorDictModule:
+    return as_policy(RandomController(seed))
+
+
+def _tasks(maze_name: str, protocol: str, episodes: int, rng: np.random.Generator) -> list[Task]:
+    maze = get_maze(maze_name)
+    if protocol == "single_goal":
+        return [Task(maze.eval_goal_cell) for _ in range(episodes)]
+    if protocol == "multi_goal":
+        cells = maze.open_cells
+        return [Task(cells[i], goal_noise=0.1) for i in rng.integers(len(cells), size=episodes)]
+    if not maze.ogbench_tasks:
+        raise ValueError(f"maze {maze_name!r} has no OGBench tasks (only medium and large do)")
+    per_task = math.ceil(episodes / len(maze.ogbench_tasks))
+    return [Task(goal, reset_cell=start) for start, goal in maze.ogbench_tasks for _ in range(per_task)]
+
+
+def run_episodes(policy, maze: str, tasks: list[Task], seed: int, device="cpu") -> dict[str, np.ndarray]:
+    """Roll ``policy`` on every task (batched, ``MAX_BATCH`` at a time); per-episode returns and successes."""
+    returns, successes = [], []
+    for start in range(0, len(tasks), MAX_BATCH):
+        chunk = tasks[start:start + MAX_BATCH]
+        env = PointMazeBatchEnv(maze, len(chunk), seed=seed + start, device=device)
+        env.set_tasks(chunk)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(env.horizon, policy=policy, break_when_any_done=False)
+        reward = rollout.get(("next", "reward")).squeeze(-1)
+        returns.append(reward.sum(-1).cpu().numpy())
+        successes.append((reward > 0).any(-1).cpu().numpy())
+        env.close()
+    return {"returns": np.concatenate(returns), "successes": np.concatenate(successes)}
+
+
+def normalize(returns: np.ndarray, ref_min: float, ref_max: float) -> np.ndarray:
+    return 100.0 * (np.asarray(returns, dtype=np.float64) - ref_min) / (ref_max - ref_min)
+
+
+def _mean_se(values: np.ndarray) -> tuple[float, float]:
+    values = np.asarray(values, dtype=np.float64)
+    se = float(values.std(ddof=1) / math.sqrt(len(values))) if len(values) > 1 else float("nan")
+    return float(values.mean()), se
+
+
+def evaluate(policy, maze: str, protocol: str, episodes: int, seed: int = 0, local_ref: dict | None = None,
+             device="cpu") -> dict:
+    """One protocol's metrics (keys as in docs/interfaces.md)."""
+    check_protocol(protocol)
+    spec = get_maze(maze)
+    rng = np.random.default_rng(seed)
+    tasks = _tasks(maze, protocol, episodes, rng)
+    result = run_episodes(policy, maze, tasks, seed=seed, device=device)
+    if protocol == "ogbench_tasks":
+        per_task = result["successes"].reshape(len(spec.ogbench_tasks), -1).mean(-1) * 100
+        mean, se = _mean_se(result["successes"] * 100.0)
+        return {"success": mean, "success_se": se, "per_task": per_task.tolist(), "episodes": len(tasks)}
+    returns = result["returns"]
+    d4rl = normalize(returns, *spec.d4rl_ref)
+    metrics = {"return": float(returns.mean()), "episodes": len(tasks), "episode_returns": returns.tolist(),
+               "success": float(result["successes"].mean() * 100)}
+    metrics["normalized_d4rl"], metrics["normalized_d4rl_se"] = _mean_se(d4rl)
+    if local_ref is not None:
+        local = normalize(returns, local_ref["min"], local_ref["max"])
+        metrics["normalized_local"], metrics["normalized_local_se"] = _mean_se(local)
+    return metrics
+
+
+def local_reference_scores(maze: str, episodes: int = 100) -> dict[str, float]:
+    """Minari's recipe: mean single-goal return of a random policy and of the noise-free controller."""
+    tasks = _tasks(maze, "single_goal", episodes, np.random.default_rng(REFERENCE_SEED))
+    random_returns = run_episodes(random_policy(REFERENCE_SEED), maze, tasks, seed=REFERENCE_SEED)["returns"]
+    expert_returns = run_episodes(expert_policy(maze), maze, tasks, seed=REFERENCE_SEED)["returns"]
+    return {"random": float(random_returns.mean()), "expert": float(expert_returns.mean())}
