@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from bench.mazes import SUCCESS_RADIUS, get_maze
@@ -63,6 +63,11 @@ class PointMazeBatchEnv(EnvBase):
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=batch + (2,), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=batch + (1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            {key: Categorical(2, shape=batch + (1,), dtype=torch.bool, device=self.device)
+             for key in ("done", "terminated", "truncated")},
+            shape=batch,
+        )
 
     def set_tasks(self, tasks: list[Task]) -> None:
         if len(tasks) != self.num_envs:
@@ -99,7 +104,7 @@ class PointMazeBatchEnv(EnvBase):
         return out
 
     def _step(self, tensordict):
-        actions = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        actions = np.clip(tensordict.get("action").detach().cpu().numpy().astype(np.float64), -1.0, 1.0)
         for index, env in enumerate(self._envs):
             obs, _, _, _, _ = env.step(actions[index])
             self._obs[index] = obs["observation"]

@@ -236,10 +236,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     except NonFiniteLoss as error:
         record["status"] = "failed"
         record["failure"] = {"step": error.step, "reason": str(error)}
-    except KeyboardInterrupt:
-        if checkpoint_every:
-            _save_checkpoint(work_dir, step, agent, sampler, curve, cfg_hash)
-        raise
+    # On Ctrl-C nothing new is saved: an interrupt can land mid-update; the last periodic checkpoint is consistent.
     record["wall_time_s"] = time.perf_counter() - started
     record["train_steps_done"] = step + 1 if record["status"] == "ok" else record["failure"]["step"]
     target = record_path

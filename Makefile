@@ -1,0 +1,44 @@
+# gcrl-bench: `make bench` (quick profile, default suite, >= 3 seeds) and `make test` are the whole set-up.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# CPU machines: torch 2.13.0 first (a bare `torch` requirement pulls a multi-GB CUDA build). GPU machines may set
+# TORCH_SPEC to the CUDA build they want; the project's ranges accept it.
+TORCH_SPEC ?= torch==2.13.0
+PROFILE ?= quick
+SUITE ?= qrl_maze2d
+SEEDS ?= 3
+JOBS ?=
+METHODS ?=
+EXTRA ?=
+TEST_WORKERS ?= 2
+
+.PHONY: venv data bench report perf test test-slow clean-results
+
+$(BIN)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q "$(TORCH_SPEC)"
+	$(BIN)/pip install -q -e ".[test,cluster]"
+	touch $@
+
+venv: $(BIN)/.installed
+
+data: venv
+	$(BIN)/python -m bench build --profile $(PROFILE)
+
+bench: data
+	$(BIN)/python -m bench sweep --suite $(SUITE) --profile $(PROFILE) --seeds $(SEEDS) \
+		$(if $(JOBS),--jobs $(JOBS)) $(if $(METHODS),--methods $(METHODS)) $(EXTRA)
+
+report: venv
+	$(BIN)/python -m bench report --suite $(SUITE)
+
+perf: venv
+	$(BIN)/python -m bench perf
+
+test: venv
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=15
+
+test-slow: venv
+	$(BIN)/python -m pytest -q -m slow --durations=15

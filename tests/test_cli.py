@@ -1,0 +1,29 @@
+"""The console entry point: every subcommand has --help; bad input exits 2 with the valid choices."""
+import subprocess
+import sys
+
+import pytest
+
+from bench.cli import main
+
+
+@pytest.mark.parametrize("command", [[], ["build"], ["train"], ["list"], ["perf"], ["sweep"], ["report"]])
+def test_help(command, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(command + ["--help"])
+    assert exit_info.value.code == 0
+    assert "usage" in capsys.readouterr().out
+
+
+def test_module_entry_point_runs():
+    out = subprocess.run([sys.executable, "-m", "bench", "list"], capture_output=True, text=True, check=True)
+    assert "gcbc" in out.stdout and "umaze" in out.stdout
+
+
+def test_bad_names_exit_2_listing_valid(capsys, tmp_path):
+    assert main(["train", "--algo", "gcbc", "--maze", "tiny", "--profile", "smoke"]) == 2
+    assert "valid: umaze, medium, large" in capsys.readouterr().err
+    assert main(["train", "--algo", "nope", "--maze", "umaze"]) == 2
+    assert "valid:" in capsys.readouterr().err
+    assert main(["build", "--maze", "umaze", "--size", "lots", "--root", str(tmp_path)]) == 2
+    assert "invalid dataset size" in capsys.readouterr().err
