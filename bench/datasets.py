@@ -111,13 +111,16 @@ def generate_stream(maze: str, size: int, seed: int, progress=None) -> dict[str,
     reached = np.zeros(size, dtype=bool)
     ends = np.zeros(size, dtype=bool)
     noise = rng.normal(0.0, ACTION_NOISE_STD, size=(size, 2))
+    step = env.step
     observations[0] = obs_dict["observation"]
     steps_on_goal = 0
     chunk = max(size // 200, 1)
     for t in range(size):
         goal = env.goal.copy()
-        action = np.clip(controller(observations[t], goal) + noise[t], -1.0, 1.0)
-        obs_dict, _, _, _, info = env.step(action)
+        action = controller(observations[t], goal)
+        action += noise[t]
+        np.clip(action, -1.0, 1.0, out=action)
+        obs_dict, _, _, _, info = step(action)
         observations[t + 1] = obs_dict["observation"]
         actions[t], goals[t] = action, goal
         steps_on_goal += 1

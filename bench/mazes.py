@@ -5,6 +5,7 @@ gymnasium-robotics grid; ``x = (col + 0.5) − W/2``, ``y = H/2 − (row + 0.5)`
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
@@ -199,20 +200,25 @@ class WaypointController:
             centre = self.maze.cell_to_xy(cell)
             if self.jitter:
                 centre = centre - self.rng.uniform(0.0, 0.2, size=2)
-            self.waypoints.append(centre)
-        self.waypoints.append(np.array(goal, dtype=np.float64))
+            self.waypoints.append((float(centre[0]), float(centre[1])))
+        self.waypoints.append((float(goal[0]), float(goal[1])))
         self.goal = np.array(goal, dtype=np.float64)
         self.index = 0
 
     def __call__(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        xy, velocity = obs[:2], obs[2:4]
-        if self.goal is None or abs(self.goal[0] - goal[0]) + abs(self.goal[1] - goal[1]) > 1e-6:
-            self._plan(xy, goal)
-        elif self.maze.xy_to_cell(xy) not in self.cells[self.index:]:
-            self._plan(xy, goal)
-        target = self.waypoints[self.index]
-        if self.index < len(self.waypoints) - 1 and np.hypot(*(target - xy)) < self.REACHED:
+        # Plain float arithmetic: numpy calls on 2-vectors cost more than the MuJoCo step in the generation loop.
+        x, y, vx, vy = float(obs[0]), float(obs[1]), float(obs[2]), float(obs[3])
+        gx, gy = float(goal[0]), float(goal[1])
+        if self.goal is None or abs(self.goal[0] - gx) + abs(self.goal[1] - gy) > 1e-6:
+            self._plan(np.array([x, y]), np.array([gx, gy]))
+        else:
+            cell = (int(math.floor(self.maze.height / 2 - y)), int(math.floor(x + self.maze.width / 2)))
+            if cell not in self.cells[self.index:]:
+                self._plan(np.array([x, y]), np.array([gx, gy]))
+        tx, ty = self.waypoints[self.index]
+        if self.index < len(self.waypoints) - 1 and math.hypot(tx - x, ty - y) < self.REACHED:
             self.index += 1
-            target = self.waypoints[self.index]
-        action = self.P_GAIN * (target - xy) + self.D_GAIN * velocity
-        return np.clip(action, -1.0, 1.0)
+            tx, ty = self.waypoints[self.index]
+        ax = self.P_GAIN * (tx - x) + self.D_GAIN * vx
+        ay = self.P_GAIN * (ty - y) + self.D_GAIN * vy
+        return np.array([min(max(ax, -1.0), 1.0), min(max(ay, -1.0), 1.0)])
