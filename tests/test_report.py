@@ -1,0 +1,255 @@
+"""bench.report: tidy CSV, the seed-layout Markdown table, aggregates, plots, header, problems, deviations."""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from rich.console import Console
+
+from bench import report, runner, stats
+from tests.test_runner import FAKE, SUITE, fake_job, fake_resolve, fake_score
+
+REPO = Path(__file__).resolve().parents[1]
+DEVIATIONS = "- lambda lr 0.1 instead of 1e-2\n- 20k steps"
+
+
+def write_run(results: Path, algo: str, maze: str, seed: int, profile: str = "quick", marker: Path | None = None,
+              deviations: str | None = None, protocols=None) -> dict:
+    results.mkdir(parents=True, exist_ok=True)
+    suite = runner.load_suite(SUITE)
+    method = next(m for m in suite["methods"] if m["algo"] == algo)
+    protocols = protocols or runner.method_protocols(suite, method)
+    cfg = fake_resolve(algo, maze, profile, seed, [f"fake.marker_dir={marker or results}",
+                                                   runner.protocols_override(protocols)])
+    spec = runner.RunSpec(suite=SUITE, method=method["display"], algo=algo, maze=maze, profile=profile, seed=seed,
+                          protocols=protocols, overrides=["train.steps=100"], cfg=cfg,
+                          config_hash=runner.config_hash(cfg),
+                          record_path=str(runner.record_path(results, SUITE, algo, maze, profile, seed)),
+                          job=fake_job, runner_meta={"command": "python -m bench sweep --suite qrl_maze2d",
+                                                     "deviations": deviations})
+    runner.execute(spec)
+    rec = json.loads(Path(spec.record_path).read_text())
+    assert rec["status"] == "ok" or (Path(marker or results) / f"nan-{algo}-{maze}-{seed}").exists(), rec["failure"]
+    return rec
+
+
+@pytest.fixture(scope="module")
+def populated(tmp_path_factory):
+    """gcbc and qrl on all mazes x 3 seeds, msg single-goal on umaze x 2 seeds, plus one failed, one partial and one
+    other-schema record, and smoke-profile runs."""
+    results = tmp_path_factory.mktemp("rep") / "results"
+    results.mkdir()
+    for algo in ("gcbc", "qrl"):
+        for maze in ("umaze", "medium", "large"):
+            for seed in range(3):
+                write_run(results, algo, maze, seed, deviations=DEVIATIONS if algo == "qrl" else None)
+    for seed in range(2):
+        write_run(results, "msg", "umaze", seed)
+    (results / "nan-crl-umaze-0").touch()
+    write_run(results, "crl", "umaze", 0)       # failed: "loss_bc is nan"
+    write_run(results, "gcbc", "umaze", 0, profile="smoke")
+    partial = runner.record_path(results, SUITE, "crl", "medium", "quick", 0)
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    partial.write_text('{"schema": 1, "status": "ok", "metr')
+    old = runner.record_path(results, SUITE, "crl", "large", "quick", 0)
+    old.parent.mkdir(parents=True, exist_ok=True)
+    old.write_text(json.dumps({"schema": 0, "status": "ok", "algo": "crl", "maze": "large", "metrics": {
+        "single_goal": {"normalized_d4rl": 999.0}}}))
+    out = report.generate(SUITE, results, console=Console(file=io.StringIO()), reps=2000)
+    return results, out
+
+
+def test_tidy_csv(populated):
+    results, out = populated
+    df = pd.read_csv(out["csv"])
+    assert out["csv"] == results / f"{SUITE}.csv"
+    # ok records: gcbc+qrl 18 quick x 2 protocols, msg 2 x 1, gcbc smoke 1 x 2; 5 scalar metrics each
+    assert len(df) == (18 * 2 + 2 * 1 + 1 * 2) * 5
+    assert set(df["metric"]) == {"normalized_d4rl", "normalized_d4rl_se", "normalized_local", "return", "episodes"}
+    assert not df.duplicated(["algo", "maze", "profile", "seed", "protocol", "metric"]).any()
+    assert 999.0 not in set(df["value"])                       # the other-schema record is not mixed in
+    assert "crl" not in set(df["algo"])                         # failed / partial / old-schema: no rows
+    row = df[(df.algo == "qrl") & (df.maze == "large") & (df.seed == 2) & (df.protocol == "multi_goal")
+             & (df.metric == "normalized_d4rl") & (df.profile == "quick")]
+    assert row["value"].item() == fake_score("qrl", "large", 2, "multi_goal")
+    assert set(df[df.algo == "msg"]["protocol"]) == {"single_goal"}
+
+
+def _table_rows(md: str) -> dict[str, list[str]]:
+    lines = [l for l in md.splitlines() if l.startswith("| ")]
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    rows = {}
+    for l in lines[1:]:
+        cells = [c.strip() for c in l.strip("|").split("|")]
+        if cells[0] in ("Method",):
+            break
+        rows[cells[0]] = dict(zip(header[1:], cells[1:]))
+    return rows
+
+
+def test_markdown_table_layout_values_and_seed_numbers(populated):
+    results, out = populated
+    md = out["markdown"].read_text()
+    assert out["markdown"] == results / f"{SUITE}.md" and out["profile"] == "quick"
+    rows = _table_rows(md.split("## Results")[1])
+    suite = runner.load_suite(SUITE)
+    assert list(rows) == [m["display"] for m in suite["methods"]]     # every method, in the suite's order
+    cols = list(rows["QRL"])
+    assert cols == ["Single-Goal umaze", "Single-Goal medium", "Single-Goal large", "Single-Goal **Average**",
+                    "Multi-Goal umaze", "Multi-Goal medium", "Multi-Goal large", "Multi-Goal **Average**"]
+    # a cell: mean ± sample std over seeds (n seeds) · the seed's published value
+    vals = [fake_score("gcbc", "medium", s, "single_goal") for s in range(3)]
+    assert rows["GCBC"]["Single-Goal medium"] == (
+        f"{np.mean(vals):.2f} ± {np.std(vals, ddof=1):.2f} (3 seeds) · seed —")
+    q = [fake_score("qrl", "umaze", s, "single_goal") for s in range(3)]
+    assert rows["QRL"]["Single-Goal umaze"] == f"**{np.mean(q):.2f} ± {np.std(q, ddof=1):.2f}** (3 seeds) · seed 47.40 ± 23.72"
+    # MSG: best in its column (70 + 1.5 > 50 + 3 for gcbc, < qrl) -> not bold; n=2; multi-goal not evaluated
+    m = [fake_score("msg", "umaze", s, "single_goal") for s in range(2)]
+    assert rows["MSG (#critic=64)"]["Single-Goal umaze"].startswith(f"{np.mean(m):.2f} ± {np.std(m, ddof=1):.2f} (2 seeds)")
+    assert rows["MSG (#critic=64)"]["Multi-Goal large"] == "— · seed —"
+    assert rows["MSG (#critic=64)"]["Single-Goal medium"].startswith("no runs · seed 57.00 ± 17.20")
+    # averages: mean over mazes of per-maze means; the seed's own average beside it; MSG's is partial -> marked
+    qa = np.mean([np.mean([fake_score("qrl", mz, s, "multi_goal") for s in range(3)]) for mz in suite["mazes"]])
+    assert rows["QRL"]["Multi-Goal **Average**"] == f"**{qa:.2f}** · seed 165.07"
+    assert rows["MSG (#critic=64)"]["Single-Goal **Average**"].endswith("(1/3 mazes) · seed 105.80")
+    # methods without modules keep their row with the seed's numbers
+    assert rows["Diffuser"]["Single-Goal large"] == "not implemented · seed 7.98 ± 1.54"
+    assert rows["MPPI with GT Dynamics"]["Multi-Goal large"] == "not implemented · seed 8"
+    assert rows["Contrastive RL"]["Single-Goal umaze"] == "failed (1 run) · seed 95.11 ± 46.23"
+    assert rows["Contrastive RL"]["Single-Goal large"].startswith("no runs")   # its only record: another schema
+    # exactly one bold cell per column that has values
+    for col in cols:
+        assert sum("**" in r[col].split(" · ")[0] for r in rows.values()) == 1, col
+
+
+def test_best_is_bold_and_follows_the_data(tmp_path):
+    results = tmp_path / "results"
+    write_run(results, "gcbc", "umaze", 0)
+    write_run(results, "qrl", "umaze", 0)
+    rows = _table_rows(report.generate(SUITE, results, reps=200)["markdown"].read_text().split("## Results")[1])
+    assert rows["QRL"]["Single-Goal umaze"].startswith("**")
+    assert not rows["GCBC"]["Single-Goal umaze"].startswith("**")
+    assert "(1 seed)" in rows["QRL"]["Single-Goal umaze"]                     # n = 1: no ± std
+    assert "±" not in rows["QRL"]["Single-Goal umaze"].split(" · ")[0]
+    write_run(results, "gcbc", "umaze", 1, marker=tmp_path)                    # nothing changes the order here
+    for p in (runner.record_path(results, SUITE, "gcbc", "umaze", "quick", s) for s in (0, 1)):
+        rec = json.loads(p.read_text())
+        rec["metrics"]["single_goal"]["normalized_d4rl"] = 500.0
+        p.write_text(json.dumps(rec))
+    rows = _table_rows(report.generate(SUITE, results, reps=200)["markdown"].read_text().split("## Results")[1])
+    assert rows["GCBC"]["Single-Goal umaze"].startswith("**500.00 ± 0.00** (2 seeds)")
+    assert not rows["QRL"]["Single-Goal umaze"].startswith("**")
+    # a tie for the best: both bold
+    p = runner.record_path(results, SUITE, "qrl", "umaze", "quick", 0)
+    rec = json.loads(p.read_text())
+    rec["metrics"]["single_goal"]["normalized_d4rl"] = 500.0
+    p.write_text(json.dumps(rec))
+    rows = _table_rows(report.generate(SUITE, results, reps=200)["markdown"].read_text().split("## Results")[1])
+    assert rows["GCBC"]["Single-Goal umaze"].startswith("**") and rows["QRL"]["Single-Goal umaze"].startswith("**")
+
+
+def test_seed_averages_reproduce_the_published_ones():
+    suite = runner.load_suite(SUITE)
+    seed = report.load_seed_table(suite)
+    n = 0
+    for setting, published in suite["seed_averages"].items():
+        for method, value in published.items():
+            assert report.seed_average(seed, setting, suite["mazes"], method) == pytest.approx(value, abs=0.006)
+            n += 1
+    assert n == 17
+    assert report.seed_average(seed, "multi-goal", suite["mazes"], "MSG (#critic=64)") is None
+
+
+def test_aggregates_are_stratified_bootstrap_iqm(populated):
+    results, out = populated
+    md = out["markdown"].read_text()
+    per_maze = [[fake_score("qrl", mz, s, "single_goal") for s in range(3)] for mz in ("umaze", "medium", "large")]
+    est = stats.stratified_bootstrap_ci(per_maze, stats.iqm, reps=2000)
+    line = next(l for l in md.splitlines() if l.startswith("| QRL | single-goal |"))
+    assert est.fmt(2) in line and f"| 9 |" in line
+    assert stats.iqm(np.concatenate(per_maze)) == pytest.approx(est.value)
+    assert "Stratified bootstrap" in md
+
+
+def test_plots_are_written_and_embedded(populated):
+    results, out = populated
+    md = out["markdown"].read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert any("scores" in l for l in links) and sum("curves" in l for l in links) == 3
+    for link in links:
+        png = results / link
+        assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_header_problems_failures_and_deviations(populated):
+    results, out = populated
+    md = out["markdown"].read_text()
+    recs = [json.loads(p.read_text()) for p in (results / "runs" / SUITE).rglob("quick-seed*.json")
+            if p.read_text().endswith("}") and json.loads(p.read_text()).get("schema") == 1]
+    compute = sum(r["wall_time_s"] for r in recs)
+    assert f"**total compute**: {compute:.0f} s" in md
+    assert "**profile**: `quick` (other profiles on disk: smoke)" in md
+    assert "**seeds**: 0, 1, 2; runs: 20 ok, 1 failed" in md
+    assert f"python -m bench report --suite {SUITE} --results-dir {results} --profile quick" in md
+    assert "`python -m bench sweep --suite qrl_maze2d`" in md
+    assert "torch " in md.split("**versions**")[1].splitlines()[0]
+    assert "device: cpu (21 runs)" in md
+    assert "loss_bc is nan" in md.split("## Failed runs")[1] and "--retry-failed" in md
+    problems = md.split("## Records not used")[1]
+    assert "crl/medium/quick-seed0.json`: unreadable or partial" in problems
+    assert "crl/large/quick-seed0.json`: schema 0, current is 1" in problems
+    dev = md.split("## Deviations")[1]
+    assert "### QRL (`qrl`)" in dev and "> - lambda lr 0.1 instead of 1e-2" in dev
+    assert "### GCBC (`gcbc`)" in dev
+    assert "### Diffuser" not in dev
+    # the other profile gets its own report
+    smoke = (results / f"{SUITE}-smoke.md").read_text()
+    assert "**profile**: `smoke`" in smoke and "runs: 1 ok, 0 failed" in smoke
+
+
+def test_report_cli_and_errors(populated, tmp_path):
+    results, _ = populated
+    parser = report.add_arguments(argparse.ArgumentParser())
+    c = Console(file=io.StringIO())
+    assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(tmp_path / "r"),
+                                          "--profile", "smoke"]), console=c) == 0
+    assert (tmp_path / "r" / f"{SUITE}.md").is_file() and (tmp_path / "r" / f"{SUITE}.csv").is_file()
+    assert "No finished runs." in (tmp_path / "r" / f"{SUITE}.md").read_text()
+    c = Console(file=io.StringIO())
+    assert report.main(parser.parse_args(["--suite", "nope", "--results-dir", str(tmp_path)]), console=c) == 2
+    assert "qrl_maze2d" in c.file.getvalue()
+    c = Console(file=io.StringIO())
+    assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(tmp_path), "--profile", "x"]),
+                       console=c) == 2
+    assert "paper, quick, smoke" in c.file.getvalue()
+
+
+def test_report_reads_only_records(populated):
+    """Generating the report imports neither torch nor any algorithm module."""
+    results, _ = populated
+    code = ("import sys; sys.path.insert(0, %r)\n"
+            "from bench import report\n"
+            "report.generate(%r, %r, reps=100)\n"
+            "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('algos.', 'bench.train', 'bench.datasets'))]\n"
+            "assert not bad, bad\n" % (str(REPO), SUITE, str(results)))
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
+
+
+def test_sweep_writes_the_report_at_the_end(tmp_path):
+    parser = runner.add_arguments(argparse.ArgumentParser())
+    args = parser.parse_args(["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"),
+                              "--no-progress", "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2",
+                              "--executor", "serial", "--set", f"fake.marker_dir={tmp_path}"])
+    c = Console(file=io.StringIO(), width=200)
+    assert runner.main(args, backend=FAKE, console=c) == 0
+    md = (tmp_path / "results" / f"{SUITE}.md").read_text()
+    assert "**profile**: `smoke`" in md and "(2 seeds)" in md
+    assert "sweep --suite qrl_maze2d --profile smoke --seeds 2 --methods gcbc --mazes umaze" in md

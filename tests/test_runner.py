@@ -1,0 +1,521 @@
+"""bench.runner / bench.executors: planning, resuming, failures, partial records, interrupts, executors.
+
+The mechanics run a small fake job (``fake_job`` below) that writes a realistic record per docs/interfaces.md, through
+the same ``bench.runner.execute`` wrapper and the real executors; ``test_real_*`` run the real ``bench.train.run``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rich.console import Console
+
+from bench import executors, runner
+
+SUITE = "qrl_maze2d"
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ------------------------------------------------------------------------------------------------- the fake job
+def fake_resolve(algo, maze, profile, seed, overrides):
+    """A stand-in for bench.config.resolve: a nested config, dotted overrides, unknown keys are errors."""
+    cfg = {"algo": algo, "maze": maze, "profile": profile, "seed": seed, "threads": 1,
+           "train": {"steps": {"paper": 1000, "quick": 100, "smoke": 10}[profile], "batch_size": 8},
+           "eval": {"protocols": ["single_goal", "multi_goal"], "episodes": 4},
+           "fake": {"marker_dir": "", "sleep": 0.0, "offset": 0.0}}
+    if profile not in ("paper", "quick", "smoke"):
+        raise ValueError(f"unknown profile {profile!r}; valid: paper, quick, smoke")
+    for o in overrides:
+        key, _, raw = o.partition("=")
+        try:
+            value = json.loads(raw)
+        except ValueError:
+            value = raw
+        node = cfg
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node[p]
+        if leaf not in node:
+            raise ValueError(f"unknown key {key!r}; valid: {', '.join(sorted(node))}")
+        node[leaf] = value
+    return cfg
+
+
+def fake_score(algo: str, maze: str, seed: int, protocol: str, offset: float = 0.0) -> float:
+    base = {"gcbc": 50.0, "qrl": 120.0, "crl": 90.0, "msg": 70.0, "msg_her": 60.0}[algo]
+    return base + {"umaze": 0.0, "medium": 10.0, "large": 20.0}[maze] + 3.0 * seed + (
+        5.0 if protocol == "multi_goal" else 0.0) + offset
+
+
+def fake_job(cfg: dict, record_path: str) -> dict:
+    import torch
+
+    marker = Path(cfg["fake"]["marker_dir"])
+    key = f"{cfg['algo']}/{cfg['maze']}/seed{cfg['seed']}"
+    with open(marker / "calls.log", "a") as f:
+        f.write(key + "\n")
+    time.sleep(float(cfg["fake"]["sleep"]))
+    if (marker / f"crash-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists():
+        raise RuntimeError("simulated crash")
+    t0 = time.time()
+    status, failure, metrics = "ok", None, {}
+    if (marker / f"nan-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists():
+        status, failure = "failed", {"step": 7, "reason": "loss_bc is nan"}
+    else:
+        for proto in cfg["eval"]["protocols"]:
+            s = fake_score(cfg["algo"], cfg["maze"], cfg["seed"], proto, cfg["fake"]["offset"])
+            metrics[proto] = {"normalized_d4rl": s, "normalized_d4rl_se": 1.0, "normalized_local": s * 0.8,
+                              "return": s * 1.5, "episodes": 4, "episode_returns": [s * 1.5] * 4}
+    curve = [{"step": st, "loss_bc": 1.0 / (1 + st),
+              **{f"eval/{p}/normalized_d4rl": fake_score(cfg["algo"], cfg["maze"], cfg["seed"], p) * st / 100
+                 for p in cfg["eval"]["protocols"]}} for st in (0, 50, 100)]
+    rec = {"schema": 1, "status": status, "algo": cfg["algo"], "maze": cfg["maze"], "profile": cfg["profile"],
+           "seed": cfg["seed"], "config": cfg, "metrics": metrics, "curve": curve, "failure": failure,
+           "versions": {"torch": torch.__version__}, "device": "cpu", "threads": torch.get_num_threads(),
+           "config_hash": "bench.train's own", "cfg_threads": cfg["threads"],
+           "wall_time_s": time.time() - t0 + 1.0}
+    runner.write_atomic(record_path, rec)
+    return rec
+
+
+FAKE = runner.Backend(resolve=fake_resolve, job="tests.test_runner:fake_job",
+                      implemented=lambda algo: (bool(algo), "" if algo else "not implemented (null)"),
+                      prepare=lambda specs, console: None)
+
+
+def calls(marker: Path) -> list[str]:
+    p = marker / "calls.log"
+    return p.read_text().split() if p.exists() else []
+
+
+def sweep_args(tmp_path: Path, *extra: str) -> argparse.Namespace:
+    parser = runner.add_arguments(argparse.ArgumentParser())
+    return parser.parse_args(["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"),
+                              "--no-progress", "--no-report", "--set", f"fake.marker_dir={tmp_path}", *extra])
+
+
+def quiet() -> Console:
+    return Console(file=io.StringIO(), width=200)
+
+
+def console_text(c: Console) -> str:
+    return c.file.getvalue()
+
+
+def records_on_disk(tmp_path: Path) -> dict[str, dict]:
+    out = {}
+    for p in (tmp_path / "results" / "runs" / SUITE).rglob("*.json"):
+        rec = json.loads(p.read_text())
+        out[f"{rec['algo']}/{rec['maze']}/seed{rec['seed']}"] = rec
+    return out
+
+
+# ------------------------------------------------------------------------------------------------- suite + CLI
+def test_suite_matches_the_seed_table():
+    import pandas as pd
+
+    suite = runner.load_suite(SUITE)
+    seed = pd.read_csv(REPO / "bench" / "data" / "seed_qrl_maze2d.csv")
+    displays = {m["display"]: m for m in suite["methods"]}
+    assert set(seed["method"]) <= set(displays)
+    assert set(seed["maze"]) == set(suite["mazes"]) == {"umaze", "medium", "large"}
+    assert set(seed["setting"]) == {s["name"] for s in suite["settings"]}
+    for (setting, method), _ in seed.groupby(["setting", "method"]):
+        assert setting in displays[method]["settings"], (setting, method)
+    # exactly the seed's cells: a method runs a setting iff the seed reports it (GCBC is ours, both settings)
+    for name, m in displays.items():
+        if name != "GCBC":
+            assert set(m["settings"]) == set(seed[seed["method"] == name]["setting"]), name
+    assert displays["MSG (#critic=64)"]["settings"] == ["single-goal"]
+    assert {m["algo"] for m in suite["methods"]} == {"qrl", "crl", "msg", "msg_her", "gcbc", None}
+    assert runner.method_protocols(suite, displays["MSG (#critic=64)"]) == ["single_goal"]
+    assert runner.method_protocols(suite, displays["QRL"]) == ["single_goal", "multi_goal"]
+    # data files are the project's own copies
+    for name in ("seed_qrl_maze2d.csv", "seed_vip_offline_rl.csv", "seed_plan2vec_streetlearn.csv"):
+        assert (REPO / "bench" / "data" / name).is_file()
+
+
+def test_parse_seeds():
+    assert runner.parse_seeds("3") == [0, 1, 2]
+    assert runner.parse_seeds(3) == [0, 1, 2]
+    assert runner.parse_seeds("0,1,2") == [0, 1, 2]
+    assert runner.parse_seeds("4,") == [4]
+    assert runner.parse_seeds("2-4") == [2, 3, 4]
+    assert runner.parse_seeds(None) == [0, 1, 2]
+    for bad in ("x", "1,1", "0"):
+        with pytest.raises(runner.UsageError):
+            runner.parse_seeds(bad)
+
+
+@pytest.mark.parametrize("flag,value,needle", [
+    ("--suite", "nope", "qrl_maze2d"),
+    ("--profile", "huge", "paper, quick, smoke"),
+    ("--methods", "dqn", "gcbc"),
+    ("--mazes", "giant", "umaze, medium, large"),
+    ("--set", "train.stepz=3", "steps"),
+])
+def test_unknown_choices_name_the_valid_ones(tmp_path, flag, value, needle):
+    args = sweep_args(tmp_path)
+    setattr(args, {"--suite": "suite", "--profile": "profile", "--methods": "methods", "--mazes": "mazes",
+                   "--set": "overrides"}[flag], [value] if flag == "--set" else value)
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c) == 2
+    text = console_text(c)
+    assert "error" in text and needle in text, text
+
+
+def test_plan_resources():
+    assert executors.plan_resources(10, cpus=2) == (2, 1)
+    assert executors.plan_resources(1, cpus=2) == (1, 1)
+    assert executors.plan_resources(10, jobs=1, cpus=2) == (1, 2)
+    assert executors.plan_resources(10, threads=2, cpus=2) == (1, 2)
+    assert executors.plan_resources(10, jobs=4, threads=1, cpus=2) == (4, 1)
+    assert executors.plan_resources(10, cpus=16) == (10, 1)
+
+
+def test_not_implemented_methods_are_listed_not_run(tmp_path):
+    c = quiet()
+    backend = dataclasses.replace(FAKE, implemented=lambda a: (a == "gcbc", "not implemented (ModuleNotFoundError)"))
+    res = runner.sweep(SUITE, "smoke", seeds="1", mazes="umaze", overrides=[f"fake.marker_dir={tmp_path}"],
+                       results_dir=str(tmp_path / "results"), backend=backend, console=c, progress=False,
+                       report=False)
+    names = [n for n, _ in res.not_implemented]
+    assert "QRL" in names and "Diffuser" in names and "GCBC" not in names
+    assert len(names) == len(runner.load_suite(SUITE)["methods"]) - 1
+    assert calls(tmp_path) == ["gcbc/umaze/seed0"]
+
+
+def test_default_implemented_uses_the_algorithm_registry():
+    ok, reason = runner._default_implemented(None)
+    assert not ok and "not implemented" in reason
+    import algos
+
+    for name in algos.ALGORITHMS:
+        ok, reason = runner._default_implemented(name)
+        try:
+            algos.get(name)
+            assert ok
+        except ImportError:
+            assert not ok and "not implemented" in reason
+
+
+# ------------------------------------------------------------------------------------------------- mechanics
+def test_sweep_writes_records_and_skips_finished_runs(tmp_path):
+    args = sweep_args(tmp_path, "--methods", "gcbc,msg", "--mazes", "umaze,large", "--seeds", "2", "--jobs", "2")
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c) == 0
+    assert "2 jobs x 1 threads" in console_text(c) and "[8/8] " in console_text(c)   # one log line per run
+    recs = records_on_disk(tmp_path)
+    assert len(recs) == 8 and sorted(calls(tmp_path)) == sorted(recs)
+    for key, rec in recs.items():
+        assert rec["status"] == "ok" and rec["schema"] == 1
+        assert rec["runner"]["config_hash"] == runner.config_hash(rec["config"]) == runner.record_hash(rec)
+        assert rec["config_hash"] == "bench.train's own"       # the job's own key is left alone
+        assert rec["runner"]["suite"] == SUITE and rec["runner"]["overrides"] == [f"fake.marker_dir={tmp_path}"]
+        assert rec["threads"] == 1  # 2 jobs x 1 thread on this machine, set inside the job
+        expected = ["single_goal"] if rec["algo"] == "msg" else ["single_goal", "multi_goal"]
+        assert rec["config"]["eval"]["protocols"] == expected and sorted(rec["metrics"]) == sorted(expected)
+        assert "sweep --suite qrl_maze2d" in rec["runner"]["command"]
+    path = runner.record_path(tmp_path / "results", SUITE, "gcbc", "large", "smoke", 1)
+    assert path.is_file()
+    # nothing left behind by the atomic writes
+    assert not list((tmp_path / "results").rglob("*.tmp"))
+    # second sweep: everything finished with the same config -> no job runs
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c) == 0
+    assert len(calls(tmp_path)) == 8
+    assert "8 already done, 0 to run" in console_text(c)
+
+
+def test_threads_override_reaches_the_job(tmp_path):
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--threads", "2")
+    assert runner.main(args, backend=FAKE, console=quiet()) == 0
+    (rec,) = records_on_disk(tmp_path).values()
+    assert rec["threads"] == 2 and rec["runner"]["threads"] == 2 and rec["cfg_threads"] == 2
+    # threads are how a run executes, not what it computes: a rerun with other threads skips it
+    c = quiet()
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--threads", "1")
+    assert runner.main(args, backend=FAKE, console=c) == 0 and len(calls(tmp_path)) == 1
+    assert "1 already done" in console_text(c)
+
+
+def test_failed_runs_are_kept_and_retried_only_on_request(tmp_path):
+    (tmp_path / "crash-gcbc-umaze-1").touch()   # the job raises
+    (tmp_path / "nan-gcbc-medium-0").touch()    # the job writes its own failed record
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "2", "--executor", "serial")
+    assert runner.main(args, backend=FAKE, console=quiet()) == 1
+    recs = records_on_disk(tmp_path)
+    assert recs["gcbc/umaze/seed1"]["status"] == "failed"
+    assert "simulated crash" in recs["gcbc/umaze/seed1"]["failure"]["reason"]
+    assert recs["gcbc/medium/seed0"]["failure"] == {"step": 7, "reason": "loss_bc is nan"}
+    assert recs["gcbc/umaze/seed0"]["status"] == "ok"
+    n = len(calls(tmp_path))
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c) == 0      # failed ones kept, nothing rerun
+    assert len(calls(tmp_path)) == n and "--retry-failed" in console_text(c)
+    (tmp_path / "crash-gcbc-umaze-1").unlink()
+    (tmp_path / "nan-gcbc-medium-0").unlink()
+    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "2",
+                                  "--retry-failed", "--executor", "serial"), backend=FAKE, console=quiet()) == 0
+    assert sorted(calls(tmp_path)[n:]) == ["gcbc/medium/seed0", "gcbc/umaze/seed1"]
+    assert all(r["status"] == "ok" for r in records_on_disk(tmp_path).values())
+
+
+def test_partial_and_foreign_records_are_rerun(tmp_path):
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "3", "--executor", "serial")
+    assert runner.main(args, backend=FAKE, console=quiet()) == 0
+    root = tmp_path / "results"
+    p0 = runner.record_path(root, SUITE, "gcbc", "umaze", "smoke", 0)
+    p1 = runner.record_path(root, SUITE, "gcbc", "umaze", "smoke", 1)
+    p0.write_text(p0.read_text()[: len(p0.read_text()) // 2])          # truncated mid-write
+    p1.write_text(json.dumps({"hello": "world"}))                       # parsable, not a record
+    assert runner.classify_record(p0, None)[0] == "corrupt"
+    assert runner.classify_record(p1, None)[0] == "corrupt"
+    assert runner.main(args, backend=FAKE, console=quiet()) == 0
+    assert sorted(calls(tmp_path)[3:]) == ["gcbc/umaze/seed0", "gcbc/umaze/seed1"]
+    assert all(r["status"] == "ok" for r in records_on_disk(tmp_path).values())
+
+
+def test_schema_mismatch_is_reported_and_not_mixed_in(tmp_path):
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2", "--executor", "serial")
+    assert runner.main(args, backend=FAKE, console=quiet()) == 0
+    p = runner.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 1)
+    old = json.loads(p.read_text())
+    old["schema"] = 0
+    p.write_text(json.dumps(old))
+    assert runner.classify_record(p, old["config_hash"])[0] == "schema"
+    c = quiet()
+    res = runner.sweep(SUITE, "smoke", seeds="2", methods="gcbc", mazes="umaze",
+                       overrides=[f"fake.marker_dir={tmp_path}"], results_dir=str(tmp_path / "results"),
+                       backend=FAKE, console=c, progress=False, report=False, executor="serial")
+    assert res.schema_mismatch == [("gcbc/umaze/seed1", 0)] and res.ran == 1 and res.skipped == 1
+    assert "schema 0" in console_text(c)
+    kept = list(p.parent.glob(p.name + ".superseded-*"))
+    assert len(kept) == 1 and json.loads(kept[0].read_text())["schema"] == 0   # the old record is not lost
+    assert json.loads(p.read_text())["schema"] == 1
+
+
+def test_changed_config_supersedes_old_records(tmp_path):
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--executor", "serial")
+    assert runner.main(args, backend=FAKE, console=quiet()) == 0
+    args2 = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--set", "fake.offset=7",
+                      "--executor", "serial")
+    assert runner.main(args2, backend=FAKE, console=quiet()) == 0
+    assert len(calls(tmp_path)) == 2
+    rec = records_on_disk(tmp_path)["gcbc/umaze/seed0"]
+    assert rec["metrics"]["single_goal"]["normalized_d4rl"] == fake_score("gcbc", "umaze", 0, "single_goal", 7)
+    p = runner.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 0)
+    assert len(list(p.parent.glob(p.name + ".superseded-*"))) == 1
+    assert runner.main(args2, backend=FAKE, console=quiet()) == 0 and len(calls(tmp_path)) == 2
+
+
+def test_interrupt_halfway_then_resume_without_redoing_finished_runs(tmp_path):
+    args = sweep_args(tmp_path, "--methods", "gcbc,qrl", "--mazes", "umaze,medium", "--seeds", "2", "--jobs", "2",
+                      "--set", "fake.sleep=0.3")
+    seen = []
+
+    def interrupt_after_three(spec, summary):
+        seen.append(spec.key)
+        if len(seen) == 3:
+            raise KeyboardInterrupt
+
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c, on_result=interrupt_after_three) == 130
+    assert "interrupted" in console_text(c)
+    finished = {k for k, r in records_on_disk(tmp_path).items() if r["status"] == "ok"}
+    assert set(seen) <= finished and 3 <= len(finished) < 8
+    n = len(calls(tmp_path))
+    args.executor = "serial"  # resuming is the runner's logic, whatever executor runs the rest
+    assert runner.main(args, backend=FAKE, console=quiet()) == 0
+    redone = set(calls(tmp_path)[n:])
+    assert not (redone & finished)
+    assert len(records_on_disk(tmp_path)) == 8 and redone | finished == set(records_on_disk(tmp_path))
+
+
+def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
+    """Ctrl-C (SIGINT to the process group) in a real `sweep` process with the local pool; then resume."""
+    code = (
+        "import sys; sys.path.insert(0, %r)\n"
+        "import argparse\n"
+        "from bench import runner\n"
+        "from tests.test_runner import FAKE\n"
+        "p = runner.add_arguments(argparse.ArgumentParser())\n"
+        "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
+    argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
+            "--no-report", "--methods", "gcbc", "--mazes", "umaze,medium,large", "--seeds", "2", "--jobs", "2",
+            "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=0.5"]
+    proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=REPO, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and len(records_on_disk(tmp_path)) < 2:
+            time.sleep(0.1)
+        assert len(records_on_disk(tmp_path)) >= 2, proc.stdout.read1().decode() if proc.poll() is not None else ""
+        os.killpg(proc.pid, signal.SIGINT)   # what a terminal's Ctrl-C does: parent and workers
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, out.decode()
+    finished = set(records_on_disk(tmp_path))
+    assert 2 <= len(finished) < 6
+    n = len(calls(tmp_path))
+    parser = runner.add_arguments(argparse.ArgumentParser())
+    assert runner.main(parser.parse_args(argv + ["--executor", "serial"]), backend=FAKE, console=quiet()) == 0
+    assert not (set(calls(tmp_path)[n:]) & finished)
+    assert len(records_on_disk(tmp_path)) == 6
+
+
+def test_execute_writes_a_failed_record_when_the_job_cannot_import(tmp_path):
+    spec = runner.RunSpec(suite=SUITE, method="GCBC", algo="gcbc", maze="umaze", profile="smoke", seed=0,
+                          protocols=["single_goal"], overrides=[], cfg={"a": 1}, config_hash="h",
+                          record_path=str(tmp_path / "r.json"), job="nonexistent.module:run")
+    summary = runner.execute(spec)
+    rec = json.loads((tmp_path / "r.json").read_text())
+    assert summary["status"] == rec["status"] == "failed" and "ModuleNotFoundError" in rec["failure"]["reason"]
+    assert rec["runner"]["config_hash"] == "h" and rec["schema"] == runner.current_schema()
+
+
+def test_extract_deviations_section():
+    rst = ("QRL.\n\nEquations here.\n\nDeviations\n----------\n- lambda lr 0.1 (paper 1e-2)\n- BC 0.5\n\n"
+           "References\n----------\nWang et al.\n")
+    assert runner.extract_section(rst, "Deviations") == "Deviations\n\n- lambda lr 0.1 (paper 1e-2)\n- BC 0.5"
+    md = "Title\n\n## Deviations from the paper\nfewer steps\n\n## Notes\nx"
+    assert runner.extract_section(md, "Deviations") == "Deviations from the paper\n\nfewer steps"
+    assert runner.extract_section("Deviations:\n  - widths 256\nOther:\n  y", "Deviations") == \
+        "Deviations:\n\n- widths 256"
+    # a paragraph-opening colon heading with a Markdown table, to the end of the docstring
+    table = "Text.\n\nDeviations (quick only; paper is exact):\n| a | b |\n|---|---|\n| 1 | 2 |"
+    assert runner.extract_section(table) == "Deviations (quick only; paper is exact):\n\n| a | b |\n|---|---|\n| 1 | 2 |"
+    # a reST heading that says "deviation"; a reST table inside; a later "Deviations of x:" line mid-paragraph
+    rst2 = ("Intro\n=====\nx\n\nProfiles and every deviation\n============================\nquick is small. "
+            "Deviations of quick:\n\n====  ====\na     b\n====  ====\n1     2\n====  ====\n\nEnd note.")
+    got = runner.extract_section(rst2)
+    assert got.startswith("Profiles and every deviation\n\nquick is small.") and got.endswith("End note.")
+    assert runner.extract_section("no such section") is None
+    assert runner.extract_section("The deviations are none:\nmid-paragraph.") is not None  # opens the docstring
+    assert runner.extract_section("Intro text\nwith deviations noted:\nmore") is None   # mid-paragraph: no
+
+
+# ------------------------------------------------------------------------------------------------- executors
+def test_submitit_local_executor_runs_the_fake_job(tmp_path):
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2", "--executor",
+                      "submitit-local")
+    assert runner.main(args, backend=FAKE, console=quiet()) == 0
+    recs = records_on_disk(tmp_path)
+    assert sorted(recs) == ["gcbc/umaze/seed0", "gcbc/umaze/seed1"]
+    assert all(r["status"] == "ok" and r["threads"] == 1 for r in recs.values())
+    assert (tmp_path / "results" / "scratch" / "submitit" / SUITE).is_dir()
+
+
+def test_slurm_executor_writes_the_expected_sbatch_script(tmp_path, monkeypatch):
+    """No cluster here: a stub `srun` on PATH lets submitit build its SLURM executor; check the sbatch script."""
+    pytest.importorskip("submitit")
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "srun").write_text("#!/bin/sh\nexit 0\n")
+    (tmp_path / "bin" / "srun").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}")
+    e = executors.make_executor("slurm", jobs=8, threads=2, folder=tmp_path / "logs", timeout_min=90,
+                                gpus_per_run=1, slurm_partition="gpu")
+    assert e.max_in_flight is None and "array parallelism 8" in e.describe()
+    script = e._ex._executor._make_submission_file_text("python -u -m x", "uid")
+    for line in ("--cpus-per-task=2", "--gpus-per-node=1", "--partition=gpu", "--time=90", "--job-name=gcrl-bench"):
+        assert line in script
+    assert e._ex._executor.parameters["array_parallelism"] == 8
+    assert executors.REPO_ROOT in os.environ["PYTHONPATH"].split(os.pathsep)
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray = pytest.importorskip("ray")
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": {"PYTHONPATH": str(REPO)}})
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_executor_runs_the_fake_job(tmp_path, local_ray):
+    (tmp_path / "crash-gcbc-medium-0").touch()
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "1", "--executor", "ray")
+    assert runner.main(args, backend=FAKE, console=quiet()) == 1
+    recs = records_on_disk(tmp_path)
+    assert recs["gcbc/umaze/seed0"]["status"] == "ok" and recs["gcbc/umaze/seed0"]["threads"] == 1
+    assert recs["gcbc/medium/seed0"]["status"] == "failed"
+
+
+# ------------------------------------------------------------------------------------------------- the real job
+def _real_job_available() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("bench.train", "bench.config", "algos.gcbc"))
+
+
+real = pytest.mark.skipif(not _real_job_available(), reason="bench.train / bench.config / algos.gcbc not there yet")
+
+
+def _real_args(tmp_path: Path, datasets_root: Path, *extra: str) -> argparse.Namespace:
+    parser = runner.add_arguments(argparse.ArgumentParser())
+    return parser.parse_args(["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"),
+                              "--no-progress", "--methods", "gcbc", "--mazes", "umaze",
+                              "--set", f"dataset.root={datasets_root}", *extra])
+
+
+def _check_real_record(rec: dict, threads: int = 1) -> None:
+    assert rec["status"] == "ok", rec.get("failure")
+    assert rec["schema"] == runner.current_schema() and rec["algo"] == "gcbc" and rec["profile"] == "smoke"
+    assert sorted(rec["metrics"]) == ["multi_goal", "single_goal"]
+    for proto in ("single_goal", "multi_goal"):
+        m = rec["metrics"][proto]
+        assert np.isfinite(m["normalized_d4rl"]) and m["episodes"] > 0
+    assert rec["threads"] == threads and rec["config"]["threads"] == threads
+    assert rec["runner"]["config_hash"] == runner.config_hash(rec["config"])
+    assert rec["runner"]["deviations"] and "Deviations" in rec["runner"]["deviations"]
+    assert any("eval/single_goal/normalized_d4rl" in p for p in rec["curve"])
+
+
+@real
+def test_real_job_through_submitit_local(tmp_path, umaze_name, datasets_root):
+    """The real tiny job (gcbc, smoke) through submitit's LocalExecutor, then the report; a rerun skips it."""
+    args = _real_args(tmp_path, datasets_root, "--seeds", "1", "--executor", "submitit-local")
+    assert runner.main(args, console=quiet()) == 0
+    (rec,) = records_on_disk(tmp_path).values()
+    _check_real_record(rec)
+    md = (tmp_path / "results" / f"{SUITE}.md").read_text()
+    assert "(1 seed)" in md and "### GCBC (`gcbc`)" in md
+    c = quiet()
+    assert runner.main(args, console=c) == 0 and "1 already done, 0 to run" in console_text(c)
+
+
+@real
+def test_real_job_through_ray_local(tmp_path, umaze_name, datasets_root, local_ray):
+    args = _real_args(tmp_path, datasets_root, "--seeds", "1", "--executor", "ray", "--no-report")
+    assert runner.main(args, console=quiet()) == 0
+    (rec,) = records_on_disk(tmp_path).values()
+    _check_real_record(rec)
+
+
+@real
+@pytest.mark.slow
+def test_real_sweep_local_pool_two_methods_and_report(tmp_path, umaze_name, datasets_root):
+    """gcbc and qrl (smoke) x 2 seeds on the local pool (2 jobs x 1 thread), then the full report."""
+    parser = runner.add_arguments(argparse.ArgumentParser())
+    args = parser.parse_args(["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"),
+                              "--no-progress", "--methods", "gcbc,qrl", "--mazes", "umaze", "--seeds", "2",
+                              "--set", f"dataset.root={datasets_root}"])
+    assert runner.main(args, console=quiet()) == 0
+    recs = records_on_disk(tmp_path)
+    assert sorted(recs) == ["gcbc/umaze/seed0", "gcbc/umaze/seed1", "qrl/umaze/seed0", "qrl/umaze/seed1"]
+    assert all(r["status"] == "ok" for r in recs.values())
+    md = (tmp_path / "results" / f"{SUITE}.md").read_text()
+    assert "(2 seeds)" in md and "### QRL (`qrl`)" in md
