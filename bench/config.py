@@ -6,15 +6,14 @@ resolved config every run saves in its record. Paper hyperparameters live only i
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 from typing import Any, Iterable
 
 import algos
 from bench.datasets import PROFILE_SIZES
 from bench.mazes import MAZES, get_maze
+from bench.records import SCHEMA_VERSION, config_hash  # noqa: F401  (re-exported: part of this module's API)
 
-SCHEMA_VERSION = 1
 PROFILES = ("paper", "quick", "smoke")
 
 # Shared defaults per profile; an algorithm's profile is merged over these.
@@ -100,8 +99,3 @@ def resolve(algo: str, maze: str, profile: str, seed: int = 0, overrides: Iterab
     if cfg["maze"] not in MAZES:
         raise ValueError(f"unknown maze {cfg['maze']!r}; valid: {', '.join(MAZES)}")
     return cfg
-
-
-def config_hash(cfg: dict) -> str:
-    """A stable hash of the resolved config (what identifies a finished run)."""
-    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:16]

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
-import hashlib
 import importlib
 import importlib.util
 import json
@@ -43,8 +42,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from bench import executors as ex
+from bench.records import SCHEMA_VERSION, canonical, config_hash, package_versions, read_record
+from bench.records import write_json_atomic as write_atomic
 
-SCHEMA_VERSION = 1  # the result-record schema of docs/interfaces.md; bench.train's constant wins if it defines one
 PROFILES = ("paper", "quick", "smoke")
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 CLI = "python -m bench"  # bench/__main__.py -> bench.cli.main
@@ -52,34 +52,7 @@ DEFAULT_JOB = "bench.train:run"
 
 
 def current_schema() -> int:
-    """The schema version records must carry: bench.config's / bench.train's SCHEMA_VERSION (read from their source,
-    not imported), else this module's."""
-    for module in ("bench.config", "bench.train"):
-        value = _int_constant(module, ("SCHEMA_VERSION", "SCHEMA", "RECORD_SCHEMA"))
-        if value is not None:
-            return value
     return SCHEMA_VERSION
-
-
-def _int_constant(module: str, names: tuple[str, ...]) -> int | None:
-    try:
-        spec = importlib.util.find_spec(module)
-    except (ImportError, ValueError):
-        return None
-    if spec is not None and spec.origin and os.path.exists(spec.origin):
-        try:
-            tree = ast.parse(Path(spec.origin).read_text())
-            for node in tree.body:
-                if isinstance(node, (ast.Assign, ast.AnnAssign)):
-                    targets = node.targets if isinstance(node, ast.Assign) else [node.target]
-                    for t in targets:
-                        if isinstance(t, ast.Name) and t.id in names and node.value is not None:
-                            value = ast.literal_eval(node.value)
-                            if isinstance(value, int):
-                                return value
-        except (OSError, SyntaxError, ValueError):
-            pass
-    return None
 
 
 # ------------------------------------------------------------------------------------------------------ suites
@@ -173,53 +146,13 @@ def check_profile(suite: dict, profile: str) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------ records
-def canonical(obj: Any) -> Any:
-    """The JSON round-trip of ``obj`` (tuples -> lists, keys -> str), which is what a record stores."""
-    return json.loads(json.dumps(obj, sort_keys=True, default=str))
-
-
-EXECUTION_KEYS = ("threads",)  # how a run executes, not what it computes: left out of the hash
-
-
-def config_hash(cfg: dict) -> str:
-    """sha256 of the canonical JSON of the resolved config, without ``EXECUTION_KEYS`` (so ``--threads`` alone does
-    not invalidate finished runs)."""
-    body = {k: v for k, v in canonical(cfg).items() if k not in EXECUTION_KEYS}
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-
-
 def record_path(results_dir: str | os.PathLike, suite: str, algo: str, maze: str, profile: str, seed: int) -> Path:
     return Path(results_dir) / "runs" / suite / algo / maze / f"{profile}-seed{seed}.json"
 
 
-def write_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """Write JSON to a temporary file in the same folder, fsync, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=str)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def read_record(path: str | os.PathLike) -> dict | None:
-    """The record at ``path``, or None when missing, unparsable, partial or not a record."""
-    try:
-        with open(path) as f:
-            rec = json.load(f)
-    except (OSError, ValueError):
-        return None
-    if not isinstance(rec, dict) or not {"schema", "status"} <= rec.keys():
-        return None
-    return rec
-
-
 def record_hash(rec: dict) -> str | None:
     """The runner's hash of a record's config: stamped in ``record["runner"]["config_hash"]``, else recomputed
-    from ``record["config"]`` (a record written by ``bench train`` directly). ``record["config_hash"]`` is
-    bench.train's own (it includes threads) and is left alone."""
+    from ``record["config"]`` (a record written by ``bench train`` directly); both use bench.records.config_hash."""
     stamped = (rec.get("runner") or {}).get("config_hash") if isinstance(rec.get("runner"), dict) else None
     if stamped:
         return stamped
@@ -367,17 +300,6 @@ def failed_record(spec: RunSpec, reason: str, wall_time_s: float, step: int | No
             "failure": {"step": step, "reason": reason}, "versions": package_versions(), "device": "cpu",
             "threads": spec.threads, "wall_time_s": wall_time_s}
 
-
-def package_versions() -> dict:
-    from importlib import metadata
-
-    out = {"python": sys.version.split()[0]}
-    for pkg in ("torch", "torchrl", "tensordict", "numpy", "gymnasium", "gymnasium-robotics", "mujoco", "minari"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
 
 
 def execute(spec: RunSpec) -> dict:

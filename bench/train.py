@@ -7,12 +7,10 @@ the step; nothing already written is overwritten by a failure.
 """
 from __future__ import annotations
 
-import json
 import os
 import platform
 import random
 import time
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -20,11 +18,9 @@ import torch
 
 import algos
 from bench import datasets, evaluate
-from bench.config import SCHEMA_VERSION, config_hash
+from bench.records import SCHEMA_VERSION, config_hash, package_versions, write_json_atomic
 from bench.mazes import get_maze
 from bench.replay import GoalConditionedSampler
-
-VERSION_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium-robotics", "mujoco", "minari", "numpy")
 
 
 class NonFiniteLoss(RuntimeError):
@@ -33,31 +29,10 @@ class NonFiniteLoss(RuntimeError):
         self.step, self.key = step, key
 
 
-def package_versions() -> dict[str, str]:
-    versions = {"python": platform.python_version()}
-    for name in VERSION_PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "missing"
-    return versions
-
-
 def device_description(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-
-
-def write_json_atomic(path: Path, payload: dict) -> None:
-    """Write then rename: a reader never sees a half-written record."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as handle:
-        json.dump(payload, handle, indent=1, default=float)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 def seed_everything(seed: int) -> None:

@@ -1,6 +1,4 @@
 """Goal-conditioned sampling: future goals from the same episode with the right offset law; mixtures; flags."""
-import math
-
 import numpy as np
 import pytest
 import torch

@@ -2,7 +2,6 @@
 import json
 
 import pytest
-import torch
 
 import algos
 from bench import config, evaluate, train

@@ -1,0 +1,63 @@
+"""Result records: the schema version, the config hash that identifies a run, atomic JSON writes, package versions.
+
+Imports nothing heavy (no torch), so the runner and the reports can use it without loading the training stack.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+SCHEMA_VERSION = 1  # docs/interfaces.md; bump when a record's meaning changes
+EXECUTION_KEYS = ("threads",)  # how a run executes, not what it computes: left out of the hash
+VERSION_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium-robotics", "mujoco", "minari", "numpy")
+
+
+def canonical(obj: Any) -> Any:
+    """The JSON round-trip of ``obj`` (tuples → lists, keys → str), which is what a record stores."""
+    return json.loads(json.dumps(obj, sort_keys=True, default=str))
+
+
+def config_hash(cfg: dict) -> str:
+    """sha256 of the canonical resolved config without ``EXECUTION_KEYS`` (``--threads`` alone reruns nothing)."""
+    body = {k: v for k, v in canonical(cfg).items() if k not in EXECUTION_KEYS}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def write_json_atomic(path: str | os.PathLike, payload: Any) -> None:
+    """Write to a temporary file in the same folder, fsync, rename: a reader never sees a half-written record."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
+    with open(tmp, "w") as handle:
+        json.dump(payload, handle, indent=1, default=str)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def read_record(path: str | os.PathLike) -> dict | None:
+    """The record at ``path``, or None when missing, unparsable, partial or not a record."""
+    try:
+        with open(path) as handle:
+            record = json.load(handle)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or not {"schema", "status"} <= record.keys():
+        return None
+    return record
+
+
+def package_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in VERSION_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "missing"
+    return versions
