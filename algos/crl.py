@@ -1,0 +1,183 @@
+r"""Contrastive RL (Eysenbach, Zhang, Salakhutdinov, Levine, NeurIPS 2022) as a TorchRL ``LossModule``.
+
+Critic (twin, k = 1, 2; independent encoders): f_k(s, a, g) = φ_k(s, a)ᵀ ψ_k(g), with g = the goal state restricted to
+``model.goal_dims`` (xy by default; ``None`` = the full state). For a batch of B transitions whose goals g_j are
+geometric future states of the same episode (P(Δ) ∝ 0.99^(Δ−1), Δ ≥ 1; sampler spec ``{"kind": "future",
+"gamma": 0.99}``), the logits are the B × B matrix L_k[i, j] = φ_k(s_i, a_i)ᵀ ψ_k(g_j): positives on the diagonal,
+the other goals of the batch are the negatives.
+
+``loss.contrastive = "nce_binary"`` (default, the paper's NCE-binary)::
+
+    L_critic = mean_{k,i,j} BCE(σ(L_k[i,j]), I[i,j])
+             = mean_{k,i,j} [ softplus(L_k[i,j]) − I[i,j] · L_k[i,j] ]
+``loss.contrastive = "infonce"`` (option)::
+
+    L_critic = mean_{k,i} [ logsumexp_j L_k[i,j] − L_k[i,i] ] + λ · mean_{k,i} (logsumexp_j L_k[i,j])²,  λ = 0.01
+
+Actor (tanh-Gaussian π(a | s, g_sel), critic parameters detached)::
+
+    ã_i ~ π(· | s_i, g_i)   (reparameterised)
+    L_π = mean_i [ (1 − bc) · (α · log π(ã_i | s_i, g_i) − min_k f_k(s_i, ã_i, g_i)) + bc · (− log π(a_i | s_i, g_i)) ]
+with the batch's own future goals, bc = 0.05 and α = 0 (state inputs). Deterministic evaluation: tanh(loc).
+
+The twin critics are one ``algos.msg.EnsembleMLP`` each for φ and ψ (stacked weights, K = 2).
+
+Deviations from the paper / official code, each a config value:
+
+| config value | here | paper / official | why |
+|---|---|---|---|
+| ``train.steps`` (paper) | 1,000,000 gradient steps | ambiguous: the offline config counts learner steps of 64 SGD updates (google-research PR #1198) | 1M single-batch updates is the common offline budget; state it, override if needed |
+| ``train.steps`` quick / smoke | 25,000 / 20 | — | 14 ms per bare update on one thread, ~25 ms per loop step with sampling on the shared machine (measured) → ≈ 10 min with evaluation / seconds |
+| ``model.hidden`` quick | (256, 256) | (1024, 1024) | CPU budget: paper widths at batch 1024 are ~0.4 s/step on one thread |
+| ``train.batch_size`` quick | 256 | 1024 | CPU budget (note: B also sets the number of negatives, B − 1) |
+| ``model.goal_dims`` | [0, 1] (xy) | not stated for maze2d (AntMaze uses the xy goal indices) | eval goals are [gx, gy, 0, 0]; set ``null`` for the full state |
+| distribution | ``algos.msg.TanhGaussian`` in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian (acme, min scale 1e-3) | torchrl 0.15 ``TanhNormal`` host-syncs on every construction; scale = biased softplus + 1e-4 |
+| weights init | ``nn.Linear`` default (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default |
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictParams
+from torch import nn
+from torchrl.objectives import LossModule
+
+from algos.msg import ActorNet, EnsembleMLP, TanhGaussian, _autocast, _goal_index, make_actor, resolve_impl
+from bench.agent import Agent
+
+
+class ContrastiveCritic(nn.Module):
+    """K twin critics: φ_k(s, a) and ψ_k(g_sel) → ``([K, B, d], [K, B, d])``."""
+
+    def __init__(self, obs_dim, act_dim, goal_dim, hidden, repr_dim, num_critics=2, goal_dims=None, impl="batched",
+                 device=None):
+        super().__init__()
+        self.register_buffer("goal_idx", _goal_index(goal_dims, device))
+        g_in = len(goal_dims) if goal_dims is not None else goal_dim
+        self.sa_encoder = EnsembleMLP(num_critics, obs_dim + act_dim, hidden, repr_dim, impl=impl, device=device)
+        self.g_encoder = EnsembleMLP(num_critics, g_in, hidden, repr_dim, impl=impl, device=device)
+
+    def select_goal(self, goal):
+        return goal if self.goal_idx is None else goal.index_select(-1, self.goal_idx)
+
+    def phi(self, observation, action):
+        return self.sa_encoder(torch.cat([observation, action], -1))
+
+    def psi(self, goal):
+        return self.g_encoder(self.select_goal(goal))
+
+    def forward(self, observation, action, goal):
+        return self.phi(observation, action), self.psi(goal)
+
+    def logits(self, observation, action, goal):
+        """L_k[i, j] = φ_k(s_i, a_i)ᵀ ψ_k(g_j) → ``[K, B, B]``."""
+        phi, psi = self(observation, action, goal)
+        return torch.bmm(phi, psi.transpose(1, 2))
+
+
+def contrastive_critic_loss(logits: torch.Tensor, kind: str = "nce_binary", logsumexp_coef: float = 0.01):
+    """The critic loss from logits ``[K, B, B]`` (positives on the diagonal); see the module docstring."""
+    b = logits.shape[-1]
+    eye = torch.eye(b, device=logits.device, dtype=logits.dtype).expand_as(logits)
+    if kind == "nce_binary":
+        return F.binary_cross_entropy_with_logits(logits, eye)
+    if kind == "infonce":
+        lse = torch.logsumexp(logits, dim=-1)  # [K, B]
+        diag = torch.diagonal(logits, dim1=-2, dim2=-1)
+        return (lse - diag).mean() + logsumexp_coef * lse.pow(2).mean()
+    raise ValueError(f"loss.contrastive must be 'nce_binary' or 'infonce', got {kind!r}")
+
+
+class ContrastiveRLLoss(LossModule):
+    """Outputs ``loss_critic``, ``loss_actor`` and detached metrics (logit means, categorical accuracy)."""
+
+    critic_network: ContrastiveCritic
+    critic_network_params: TensorDictParams
+    target_critic_network_params: TensorDictParams
+
+    def __init__(self, actor_net: ActorNet, critic: ContrastiveCritic, *, contrastive="nce_binary",
+                 logsumexp_coef=0.01, bc_coef=0.05, entropy_coef=0.0, goal_key="goal", autocast=None):
+        super().__init__()
+        self.actor_net = actor_net
+        self.convert_to_functional(critic, "critic_network", create_target_params=False)
+        self.contrastive, self.logsumexp_coef = contrastive, float(logsumexp_coef)
+        self.bc_coef, self.entropy_coef = float(bc_coef), float(entropy_coef)
+        self.goal_key, self.autocast = goal_key, autocast
+        contrastive_critic_loss(torch.zeros(1, 2, 2), contrastive)  # validate the option at build time
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        obs, act, goal = td["observation"], td["action"], td[self.goal_key]
+        critic = self.critic_network
+        with _autocast(obs.device, self.autocast):
+            phi, psi = critic(obs, act, goal)
+            logits = torch.bmm(phi, psi.transpose(1, 2)).float()  # [K, B, B]
+            loss_critic = contrastive_critic_loss(logits, self.contrastive, self.logsumexp_coef)
+
+            loc, scale = self.actor_net(obs, goal)
+            dist = TanhGaussian(loc.float(), scale.float())
+            a_pi, logp_pi = dist.rsample_and_log_prob()
+            with self.critic_network_params.detach().to_module(critic):
+                phi_pi = critic.phi(obs, a_pi)
+            q_pi = (phi_pi.float() * psi.detach().float()).sum(-1)  # f_k(s_i, ã_i, g_i): [K, B]
+            q_min = q_pi.min(0).values
+            bc = -dist.log_prob(act)
+            loss_actor = ((1.0 - self.bc_coef) * (self.entropy_coef * logp_pi - q_min) + self.bc_coef * bc).mean()
+        with torch.no_grad():
+            diag = torch.diagonal(logits, dim1=-2, dim2=-1)
+            b = logits.shape[-1]
+            arange = torch.arange(b, device=logits.device)
+            acc = (logits.argmax(-1) == arange).float().mean()
+            off_mean = (logits.sum((-1, -2)) - diag.sum(-1)).mean() / max(b * (b - 1), 1)
+        return TensorDict(
+            {
+                "loss_critic": loss_critic,
+                "loss_actor": loss_actor,
+                "logits_pos": diag.mean(),
+                "logits_neg": off_mean,
+                "categorical_accuracy": acc,
+                "q_pi": q_min.mean().detach(),
+                "bc_nll": bc.mean().detach(),
+                "entropy": -logp_pi.mean().detach(),
+            },
+            batch_size=[],
+        )
+
+
+def _profile(*, steps, batch, eval_every, log_every, hidden, repr_dim):
+    return {
+        "train": {"steps": steps, "batch_size": batch, "eval_every": eval_every, "log_every": log_every},
+        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
+        "model": {"hidden": list(hidden), "actor_hidden": list(hidden), "repr_dim": repr_dim, "num_critics": 2,
+                  "goal_dims": [0, 1], "ensemble_impl": "auto", "autocast": None},
+        "optim": {"critic_lr": 3e-4, "actor_lr": 3e-4, "eps": 1e-7},
+        "loss": {"contrastive": "nce_binary", "logsumexp_coef": 0.01, "bc_coef": 0.05, "entropy_coef": 0.0},
+    }
+
+
+PROFILES = {
+    "paper": _profile(steps=1_000_000, batch=1024, eval_every=50_000, log_every=1000, hidden=(1024, 1024), repr_dim=16),
+    "quick": _profile(steps=25_000, batch=256, eval_every=12_500, log_every=200, hidden=(256, 256), repr_dim=16),
+    "smoke": _profile(steps=20, batch=32, eval_every=10, log_every=5, hidden=(32, 32), repr_dim=8),
+}
+
+
+def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> Agent:
+    if cfg.get("algo", "crl") != "crl":
+        raise ValueError(f"algos.crl builds 'crl', got {cfg.get('algo')!r}")
+    device = torch.device(device)
+    model, optim, loss_cfg = cfg["model"], cfg["optim"], cfg["loss"]
+    goal_dims = model.get("goal_dims")
+    impl = resolve_impl(model.get("ensemble_impl", "auto"), device)
+    actor_net = ActorNet(obs_dim, goal_dim, act_dim, model["actor_hidden"], goal_dims=goal_dims, use_goal=True,
+                         device=device)
+    critic = ContrastiveCritic(obs_dim, act_dim, goal_dim, model["hidden"], model["repr_dim"],
+                               num_critics=model.get("num_critics", 2), goal_dims=goal_dims, impl=impl, device=device)
+    loss = ContrastiveRLLoss(actor_net, critic, contrastive=loss_cfg["contrastive"],
+                             logsumexp_coef=loss_cfg["logsumexp_coef"], bc_coef=loss_cfg["bc_coef"],
+                             entropy_coef=loss_cfg.get("entropy_coef", 0.0), autocast=model.get("autocast")).to(device)
+    optimizers = [
+        torch.optim.Adam([p for p in loss.critic_network_params.values(True, True) if p.requires_grad], lr=optim["critic_lr"], eps=optim["eps"]),
+        torch.optim.Adam(loss.actor_net.parameters(), lr=optim["actor_lr"], eps=optim["eps"]),
+    ]
+    return Agent(loss_module=loss, optimizers=optimizers, policy=make_actor(actor_net), target_updaters=[])

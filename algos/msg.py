@@ -1,0 +1,461 @@
+r"""MSG — Model Standard-deviation Gradients (Ghasemipour, Gu, Nachum, NeurIPS 2022), and MSG + HER.
+
+Two configurations in one module (``algos/__init__.py``): ``"msg": PROFILES`` and ``"msg_her": HER_PROFILES``.
+
+Ensemble of K independently initialised Q-networks ``Q_k`` (K = 64), each with its **own** EMA target ``Q̄_k``
+(Polyak τ = 0.005, TorchRL ``SoftUpdate``) and its **own** next action ``a'_k ~ π(·|s')``::
+
+    y_k      = r + γ · m · Q̄_k(s', a'_k)                       (no entropy term in the target; y is detached)
+    L_TD     = Σ_k 0.5 · mean_b[ w_kb · (Q_k(s_b, a_b) − y_kb)² ],   w_kb ~ U(0, 2) (``loss.td_weight="uniform"``)
+    L_CQL    = α_cql · Σ_k ( mean_b Q_k(s_b, ã_b) − mean_b Q_k(s_b, a_b) ),   ã ~ π(·|s) detached, α_cql = 0.1
+    L_critic = L_TD + L_CQL
+    (members are summed, so member k's gradient is exactly that of a standalone critic; Adam makes the 1/K of a
+    plain mean irrelevant)
+
+Actor, steps < ``loss.bc_steps`` (BC warm-up, 50k in the paper)::
+
+    L_π = − mean_b log π(a_b | s_b)
+afterwards (lower confidence bound, population std over the ensemble, β = −8)::
+
+    LCB(s, ã) = mean_k Q_k(s, ã) + β · std_k Q_k(s, ã)
+    L_π       = mean_b[ α · log π(ã_b | s_b) − LCB(s_b, ã_b) ],   ã = rsample (critic parameters detached)
+SAC-adaptive entropy temperature (after the warm-up; frozen during BC, whose saturated data actions drive the
+entropy far below the target and would inflate α — measured: α 1 → 6.5 during an 800-step warm-up)::
+
+    L_α = − mean_b[ log α · (log π(ã_b | s_b) + H_target) ],   H_target = −|A|
+
+Rewards / masks (``loss.reward``, ``loss.terminate_at_goal``), from the sampler's ``goal_next_reached``:
+``"sparse"``: r = 1[goal reached at s'], m = 1 − 1[reached at s'] if terminate_at_goal else 1;
+``"minus_one"``: r = −1 every step, m = 1 − 1[reached at s'] (always terminates at the goal).
+``("next","done")`` marks a dataset episode split (a goal switch / stream end): a truncation, not a termination,
+so it never zeroes the mask.
+
+MSG (``PROFILES``): Q(s,a), π(a|s); the goal is the maze's single evaluation goal (goal spec ``{"kind": "eval_goal"}``,
+turned into ``{"kind": "fixed", "xy": ...}`` by the loop) and the reward is its sparse task reward.
+The policy still reads ``goal`` (the interface contract) but ignores it.
+MSG + HER (``HER_PROFILES``): Q(s,a,g), π(a|s,g) with hindsight goals from the sampler's mixture spec
+(current / geometric-0.99 future / random dataset states; ratios configurable); g enters the networks through
+``model.goal_dims`` (xy by default).
+
+The ensemble is ONE module with stacked weights (``EnsembleMLP``: one ``torch.baddbmm`` per layer for all members);
+a Python loop over the same stacked weights (unbound once per call) is the alternative (``model.ensemble_impl``:
+"batched" | "loop" | "auto"; "auto" picks ``ENSEMBLE_IMPL_BY_DEVICE``). Measured on this 2-core CPU, one thread,
+interleaved rounds (``OMP_NUM_THREADS=1 python -m bench.perf.crl_msg --threads 1``), a full MSG-64 update (paper
+config, 43.7 GFLOP): loop 448 ms (1.9× its FLOP-bound time at the same-run 4096² GEMM rate of 187 GFLOP/s),
+batched 565 ms (2.4×); bf16 autocast 2.1–2.9 s (this CPU's bf16 GEMM ran at 33 GFLOP/s on one thread). So "auto" =
+loop on CPU and batched on CUDA (batched matmul is the standard GPU form; not measured here: no GPU).
+
+Deviations from the paper, each a config value:
+
+| config value | here | paper | why |
+|---|---|---|---|
+| ``train.steps`` (paper) | 1,000,000 | 2.2 M (D4RL AntMaze) | Maze2D datasets are 1M transitions; 1M is the suite's paper-scale budget; set 2_200_000 to match |
+| ``model.num_critics`` quick | **8** | 64 | measured: 64 critics cost 450–1000 ms per update on one thread (≤ 1,300 updates in 10 min, too few to learn); 8 critics: 62 ms per bare update, ~95 ms per loop step on the shared machine → 6,000 updates ≈ 6–10 min. paper profile keeps 64; smoke uses 4 |
+| ``train.steps`` quick / smoke | 6,000 / 20 | 2.2 M | ~10 min on one CPU thread (with sampling and evaluation) / seconds. NOT enough for single-goal MSG to learn (see the report) |
+| ``loss.bc_steps`` quick / smoke | 600 / 5 | 50,000 | warm-up scaled with the budget (10 % of the run; the paper's is 2.3 %) |
+| ``model.autocast`` | None (fp32) everywhere | fp32 | bf16 autocast is available ("bf16") but measured 4× slower on this CPU |
+| ``loss.alpha_init`` / ``optim.alpha_lr`` | 1.0 / 3e-4 (quick: 3e-3) | not verifiable (acme SAC defaults) | SAC defaults; at 3e-4 log α moves ≤ 3e-4 per step, too slow for a 6k-step run whose Q-scale is ~0.1–1 |
+| ``optim.actor_lr`` quick | 3e-4 | 3e-5 | measured: at 3e-5 a 4,000-step run's actor stays at its BC init (umaze single-goal −14.5 vs −4.8 untrained) |
+| ``loss.td_weight`` | "uniform" (w ~ U(0,2)) | U(0,2) | "none" gives w ≡ 1 (the authors report no difference) |
+| member reduction | Σ_k of per-member means | per-member losses | each member gets the gradient of a standalone critic; with Adam a 1/K factor would not matter |
+| ``model.goal_dims`` (HER) | [0, 1] (xy) | n/a | eval goals are [gx, gy, 0, 0]; xy matches the success test |
+| ``loss.reward`` / ``terminate_at_goal`` (HER) | "sparse" / True | not verifiable | Q = discounted probability of reaching g; "minus_one" is the alternative |
+| goal mixture (HER) | current 0.1, future 0.6, random 0.3 | not verifiable | configurable via ``sampler.goals.goal.*`` |
+| value target | hand-written y_k | TorchRL TD0 estimator | TD0's estimator takes one next action per sample; MSG needs one per member |
+| distribution | ``TanhGaussian`` (this module) in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian | torchrl 0.15 ``TanhNormal`` evaluates ``(high != 1).any()`` as a Python bool at every construction (a host sync per call on GPU); same math without it |
+| weights init | ``nn.Linear`` default per member (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default; members independent |
+
+BC-phase bookkeeping: ``on_step(steps_done)`` keeps a Python flag (no sync per step) mirrored in a buffer that
+``load_state_dict`` restores it from (checkpoint resume).
+"""
+from __future__ import annotations
+
+import math
+from copy import deepcopy
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+from tensordict.nn import TensorDictParams
+from torch import distributions as D
+from torch import nn
+from torchrl.modules import ProbabilisticActor
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import SoftUpdate
+
+from bench.agent import Agent
+
+# Which ensemble execution is faster, per device type (measured with bench/perf/crl_msg.py; see module docstring).
+ENSEMBLE_IMPL_BY_DEVICE = {"cpu": "loop", "cuda": "batched"}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Networks shared with algos/crl.py
+# ----------------------------------------------------------------------------------------------------------------
+class EnsembleMLP(nn.Module):
+    """K independent ReLU MLPs held as stacked weights ``W_l: [K, in, out]``, ``b_l: [K, 1, out]``.
+
+    Input ``[B, in]`` (the same input for every member) or ``[K, B, in]`` (one input per member); output
+    ``[K, B, out]``. Member k computes ``h_{l+1} = relu(h_l W_l[k] + b_l[k])`` (no activation on the last layer).
+    Each member is initialised like ``nn.Linear`` (weights and biases U(−1/√fan_in, 1/√fan_in)), independently.
+    ``impl="batched"`` runs all members with one ``baddbmm`` per layer; ``impl="loop"`` runs a Python loop over the
+    unbound weights (same parameters, same math).
+    """
+
+    def __init__(self, num_members: int, in_dim: int, hidden, out_dim: int, impl: str = "batched", device=None):
+        super().__init__()
+        if impl not in ("batched", "loop"):
+            raise ValueError(f"impl must be 'batched' or 'loop', got {impl!r}")
+        self.num_members, self.impl = int(num_members), impl
+        dims = [int(in_dim), *[int(h) for h in hidden], int(out_dim)]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / math.sqrt(fan_in)
+            self.weights.append(nn.Parameter(torch.empty(num_members, fan_in, fan_out, device=device).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(num_members, 1, fan_out, device=device).uniform_(-bound, bound)))
+
+    @classmethod
+    def from_modules(cls, mlps, impl: str = "batched") -> "EnsembleMLP":
+        """Stack K ``nn.Sequential(Linear, ReLU, ..., Linear)`` modules (e.g. 64 separately built critics)."""
+        linears = [[m for m in mlp.modules() if isinstance(m, nn.Linear)] for mlp in mlps]
+        first = linears[0]
+        dims_hidden = [lin.out_features for lin in first[:-1]]
+        ens = cls(len(mlps), first[0].in_features, dims_hidden, first[-1].out_features, impl=impl,
+                  device=first[0].weight.device)
+        with torch.no_grad():
+            for layer in range(len(first)):
+                ens.weights[layer].copy_(torch.stack([lins[layer].weight.t() for lins in linears]))
+                ens.biases[layer].copy_(torch.stack([lins[layer].bias[None] for lins in linears]))
+        return ens
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        last = len(self.weights) - 1
+        if self.impl == "batched":
+            h = x
+            for layer, (w, b) in enumerate(zip(self.weights, self.biases)):
+                h = torch.matmul(h, w) + b if h.dim() == 2 else torch.baddbmm(b, h, w)
+                if layer < last:
+                    h = torch.relu(h)
+            return h
+        ws = [w.unbind(0) for w in self.weights]
+        bs = [b.unbind(0) for b in self.biases]
+        xs = x.unbind(0) if x.dim() == 3 else [x] * self.num_members
+        outs = []
+        for k in range(self.num_members):
+            h = xs[k]
+            for layer in range(last + 1):
+                h = torch.addmm(bs[layer][k], h, ws[layer][k])
+                if layer < last:
+                    h = torch.relu(h)
+            outs.append(h)
+        return torch.stack(outs)
+
+
+class TanhGaussian(D.Distribution):
+    """a = tanh(u), u ~ N(loc, diag(scale²)); log π(a) = log N(u) − Σ_i log(1 − tanh(u_i)²).
+
+    ``deterministic_sample`` (what TorchRL uses under ``ExplorationType.DETERMINISTIC``) = tanh(loc). ``log_prob`` of
+    external actions clamps |a| ≤ 1 − 1e-6 before atanh (dataset actions lie on the ±1 bounds).
+    """
+
+    arg_constraints: dict = {}
+    has_rsample = True
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, eps: float = 1e-6):
+        self.loc, self.scale, self.eps = loc, scale, eps
+        self.base = D.Normal(loc, scale, validate_args=False)
+        super().__init__(batch_shape=loc.shape[:-1], event_shape=loc.shape[-1:], validate_args=False)
+
+    @staticmethod
+    def _log_det(u: torch.Tensor) -> torch.Tensor:  # log(1 − tanh(u)²), numerically stable
+        return 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+
+    def rsample_and_log_prob(self, sample_shape=torch.Size()):
+        u = self.base.rsample(sample_shape)
+        return torch.tanh(u), (self.base.log_prob(u) - self._log_det(u)).sum(-1)
+
+    def rsample(self, sample_shape=torch.Size()):
+        return torch.tanh(self.base.rsample(sample_shape))
+
+    def sample(self, sample_shape=torch.Size()):
+        with torch.no_grad():
+            return self.rsample(sample_shape)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        value = value.clamp(-1.0 + self.eps, 1.0 - self.eps)
+        u = torch.atanh(value)
+        return (self.base.log_prob(u) - self._log_det(u)).sum(-1)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        return torch.tanh(self.loc)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return torch.tanh(self.loc)
+
+
+def _goal_index(goal_dims, device):
+    return None if goal_dims is None else torch.as_tensor(list(goal_dims), dtype=torch.long, device=device)
+
+
+class ActorNet(nn.Module):
+    """[s, g_sel] → MLP(ReLU) → (loc, scale) of a tanh-Gaussian; ``goal_dims=None`` with ``use_goal=False`` ignores g."""
+
+    def __init__(self, obs_dim, goal_dim, act_dim, hidden, goal_dims=None, use_goal=True, device=None):
+        super().__init__()
+        self.use_goal = use_goal
+        self.register_buffer("goal_idx", _goal_index(goal_dims, device) if use_goal and goal_dims is not None else None)
+        g_in = (len(goal_dims) if goal_dims is not None else goal_dim) if use_goal else 0
+        dims = [obs_dim + g_in, *hidden]
+        layers = []
+        for i, o in zip(dims[:-1], dims[1:]):
+            layers += [nn.Linear(i, o, device=device), nn.ReLU()]
+        layers.append(nn.Linear(dims[-1], 2 * act_dim, device=device))
+        self.mlp = nn.Sequential(*layers)
+        self.extract = NormalParamExtractor()  # scale = biased softplus (softplus(x + b), b s.t. scale(0) = 1) + 1e-4
+
+    def select_goal(self, goal):
+        return goal if self.goal_idx is None else goal.index_select(-1, self.goal_idx)
+
+    def forward(self, observation, goal):
+        x = torch.cat([observation, self.select_goal(goal)], -1) if self.use_goal else observation
+        return self.extract(self.mlp(x))
+
+
+def make_actor(net: ActorNet) -> ProbabilisticActor:
+    """The TorchRL policy: reads ``observation`` and ``goal``, writes ``action`` (random sample by default, tanh(loc)
+    under ``set_exploration_type(ExplorationType.DETERMINISTIC)``)."""
+    module = TensorDictModule(net, in_keys=["observation", "goal"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["action"], distribution_class=TanhGaussian,
+                              return_log_prob=False, default_interaction_type=InteractionType.RANDOM)
+
+
+def _autocast(device: torch.device, mode):
+    if mode in (None, "none", "fp32", False):
+        return torch.autocast(device_type=device.type, enabled=False)
+    if mode != "bf16":
+        raise ValueError(f"autocast must be None/'fp32' or 'bf16', got {mode!r}")
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+def resolve_impl(impl: str, device) -> str:
+    return ENSEMBLE_IMPL_BY_DEVICE.get(torch.device(device).type, "batched") if impl == "auto" else impl
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# MSG critic and loss
+# ----------------------------------------------------------------------------------------------------------------
+class EnsembleQ(nn.Module):
+    """Q_k(s, a[, g_sel]) for k = 1..K → ``[K, B]``. ``a`` may be ``[B, A]`` (shared) or ``[K, B, A]`` (per member)."""
+
+    def __init__(self, num_critics, obs_dim, act_dim, goal_dim, hidden, goal_dims=None, use_goal=False,
+                 impl="batched", device=None):
+        super().__init__()
+        self.use_goal = use_goal
+        self.register_buffer("goal_idx", _goal_index(goal_dims, device) if use_goal and goal_dims is not None else None)
+        g_in = (len(goal_dims) if goal_dims is not None else goal_dim) if use_goal else 0
+        self.net = EnsembleMLP(num_critics, obs_dim + act_dim + g_in, hidden, 1, impl=impl, device=device)
+
+    @property
+    def num_critics(self) -> int:
+        return self.net.num_members
+
+    def forward(self, observation, action, goal=None):
+        parts = [observation, action]
+        if self.use_goal:
+            parts.append(goal if self.goal_idx is None else goal.index_select(-1, self.goal_idx))
+        if action.dim() == 3:  # per-member actions: broadcast the rest
+            k = action.shape[0]
+            parts = [p if p.dim() == 3 else p.unsqueeze(0).expand(k, *p.shape) for p in parts]
+        return self.net(torch.cat(parts, -1)).squeeze(-1)
+
+
+def rewards_and_masks(next_reached: torch.Tensor, reward: str, terminate_at_goal: bool):
+    """(r, m), each ``[B]`` float, from ``goal_next_reached`` ``[B, 1]`` bool (see the module docstring)."""
+    hit = next_reached.reshape(-1).to(torch.float32)
+    if reward == "sparse":
+        return hit, (1.0 - hit) if terminate_at_goal else torch.ones_like(hit)
+    if reward == "minus_one":
+        return -torch.ones_like(hit), 1.0 - hit
+    raise ValueError(f"loss.reward must be 'sparse' or 'minus_one', got {reward!r}")
+
+
+def lower_confidence_bound(q: torch.Tensor, beta: float) -> torch.Tensor:
+    """LCB = mean_k Q_k + β · std_k Q_k over the ensemble dim 0 (population std); ≤ the mean for β ≤ 0."""
+    return q.mean(0) + beta * q.std(0, unbiased=False)
+
+
+def _restore_bc_phase(module, incompatible_keys) -> None:
+    module.bc_phase = bool(module._bc_flag.item() > 0.5)  # once per checkpoint load, not in the hot path
+
+
+class MSGLoss(LossModule):
+    """MSG's losses (equations in the module docstring). Outputs ``loss_qvalue`` (TD + CQL), ``loss_actor``,
+    ``loss_alpha`` and detached metrics. The critic ensemble is converted to functional with target parameters, so
+    TorchRL's ``SoftUpdate`` keeps one EMA target per member (the stacked weights are updated element-wise)."""
+
+    qvalue_network: EnsembleQ
+    qvalue_network_params: TensorDictParams
+    target_qvalue_network_params: TensorDictParams
+
+    def __init__(self, actor_net: ActorNet, qvalue: EnsembleQ, *, gamma=0.99, cql_alpha=0.1, beta=-8.0,
+                 td_weight="uniform", bc_steps=50_000, target_entropy=None, alpha_init=1.0, reward="sparse",
+                 terminate_at_goal=False, goal_key="goal", autocast=None, act_dim=2):
+        super().__init__()
+        self.actor_net = actor_net
+        self.convert_to_functional(qvalue, "qvalue_network", create_target_params=True)
+        device = next(qvalue.parameters()).device
+        self.gamma, self.cql_alpha, self.beta = float(gamma), float(cql_alpha), float(beta)
+        if td_weight not in ("uniform", "none"):
+            raise ValueError(f"loss.td_weight must be 'uniform' or 'none', got {td_weight!r}")
+        self.td_weight, self.reward, self.terminate_at_goal = td_weight, reward, bool(terminate_at_goal)
+        self.bc_steps = int(bc_steps)
+        self.bc_phase = self.bc_steps > 0
+        # the phase as a buffer too: logged without a sync, and restored from checkpoints (state_dict) by the hook
+        self.register_buffer("_bc_flag", torch.tensor(float(self.bc_phase), device=device))
+        self.register_load_state_dict_post_hook(_restore_bc_phase)
+        self.target_entropy = float(-act_dim if target_entropy is None else target_entropy)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init), device=device))
+        self.goal_key, self.autocast = goal_key, autocast
+
+    def on_step(self, steps_done: int) -> None:
+        """Called by the loop after each update with the number of updates done so far (bench/train.py passes
+        ``step + 1``): the next update is BC while ``steps_done < bc_steps``, so exactly ``bc_steps`` BC updates."""
+        phase = steps_done < self.bc_steps
+        if phase != self.bc_phase:
+            self.bc_phase = phase
+            self._bc_flag.fill_(float(phase))
+
+    def q(self, observation, action, goal=None):
+        return self.qvalue_network(observation, action, goal)
+
+    def td_targets(self, td: TensorDictBase, next_actions: torch.Tensor, params=None) -> torch.Tensor:
+        """y_k = r + γ·m·Q̄_k(s', a'_k) → ``[K, B]``, using ``params`` (default: the EMA target parameters)."""
+        params = self.target_qvalue_network_params if params is None else params
+        r, m = rewards_and_masks(td[f"{self.goal_key}_next_reached"], self.reward, self.terminate_at_goal)
+        with torch.no_grad(), params.to_module(self.qvalue_network):
+            q_next = self.qvalue_network(td["next", "observation"], next_actions, td.get(self.goal_key, None))
+        return (r + self.gamma * m * q_next.float()).detach()
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        obs, act, nobs = td["observation"], td["action"], td["next", "observation"]
+        goal = td.get(self.goal_key, None)
+        k = self.qvalue_network.num_critics
+        device = obs.device
+        with _autocast(device, self.autocast):
+            loc, scale = self.actor_net(obs, goal)
+            dist = TanhGaussian(loc.float(), scale.float())
+            a_pi, logp_pi = dist.rsample_and_log_prob()
+            with torch.no_grad():
+                nloc, nscale = self.actor_net(nobs, goal)
+                a_next = TanhGaussian(nloc.float(), nscale.float()).sample((k,))  # [K, B, A]: one per member
+            y = self.td_targets(td, a_next)
+            q_data = self.q(obs, act, goal).float()  # [K, B]
+            if self.td_weight == "uniform":
+                w = torch.rand(q_data.shape, device=device, generator=None) * 2.0
+                td_err = 0.5 * (w * (q_data - y).pow(2)).mean(-1)
+            else:
+                td_err = 0.5 * (q_data - y).pow(2).mean(-1)
+            q_pi_c = self.q(obs, a_pi.detach(), goal).float()
+            cql = self.cql_alpha * (q_pi_c.mean(-1) - q_data.mean(-1))
+            loss_q = (td_err + cql).sum()
+            alpha = self.log_alpha.detach().exp()
+            if self.bc_phase:
+                loss_actor = -dist.log_prob(act).mean()
+                q_pi = q_pi_c.detach()
+            else:
+                with self.qvalue_network_params.detach().to_module(self.qvalue_network):
+                    q_pi = self.q(obs, a_pi, goal).float()
+                loss_actor = (alpha * logp_pi - lower_confidence_bound(q_pi, self.beta)).mean()
+            lcb = lower_confidence_bound(q_pi.detach(), self.beta)
+            loss_alpha = -(self.log_alpha * (logp_pi.detach() + self.target_entropy)).mean()
+            if self.bc_phase:  # the temperature belongs to the LCB actor: frozen (zero gradient) during BC
+                loss_alpha = loss_alpha * 0.0
+        return TensorDict(
+            {
+                "loss_qvalue": loss_q,
+                "loss_actor": loss_actor,
+                "loss_alpha": loss_alpha,
+                "td_error": td_err.mean().detach(),
+                "cql_gap": (cql.mean() / max(self.cql_alpha, 1e-12)).detach(),
+                "q_data": q_data.mean().detach(),
+                "q_std": q_data.std(0, unbiased=False).mean().detach(),
+                "lcb_pi": lcb.mean(),
+                "q_pi": q_pi.detach().mean(),
+                "target_mean": y.mean().detach(),
+                "alpha": alpha,
+                "entropy": -logp_pi.mean().detach(),
+                "bc_phase": self._bc_flag.clone(),
+            },
+            batch_size=[],
+        )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Profiles and the factory
+# ----------------------------------------------------------------------------------------------------------------
+def _profile(*, steps, batch, eval_every, log_every, goals, num_critics, hidden, bc_steps, autocast, goal_dims,
+             reward, terminate_at_goal, impl="auto", actor_lr=3e-5, alpha_lr=3e-4):
+    return {
+        "train": {"steps": steps, "batch_size": batch, "eval_every": eval_every, "log_every": log_every},
+        "sampler": {"goals": goals},
+        "model": {"num_critics": num_critics, "critic_hidden": list(hidden), "actor_hidden": list(hidden),
+                  "goal_dims": goal_dims, "ensemble_impl": impl, "autocast": autocast},
+        "optim": {"critic_lr": 3e-4, "actor_lr": actor_lr, "alpha_lr": alpha_lr},
+        "loss": {"gamma": 0.99, "tau": 0.005, "cql_alpha": 0.1, "beta": -8.0, "td_weight": "uniform",
+                 "bc_steps": bc_steps, "target_entropy": None, "alpha_init": 1.0, "reward": reward,
+                 "terminate_at_goal": terminate_at_goal},
+    }
+
+
+_SINGLE_GOAL = {"goal": {"kind": "eval_goal"}}
+_HER_GOALS = {"goal": {"kind": "mixture", "p_current": 0.1, "p_future": 0.6, "p_random": 0.3, "gamma": 0.99}}
+
+PROFILES = {
+    "paper": _profile(steps=1_000_000, batch=256, eval_every=50_000, log_every=1000, goals=_SINGLE_GOAL,
+                      num_critics=64, hidden=(256, 256, 256), bc_steps=50_000, autocast=None, goal_dims=None,
+                      reward="sparse", terminate_at_goal=False),
+    "quick": _profile(steps=6_000, batch=256, eval_every=3_000, log_every=200, goals=_SINGLE_GOAL,
+                      num_critics=8, hidden=(256, 256, 256), bc_steps=600, autocast=None, goal_dims=None,
+                      reward="sparse", terminate_at_goal=False, actor_lr=3e-4, alpha_lr=3e-3),
+    "smoke": _profile(steps=20, batch=32, eval_every=10, log_every=5, goals=_SINGLE_GOAL,
+                      num_critics=4, hidden=(32, 32), bc_steps=5, autocast=None, goal_dims=None,
+                      reward="sparse", terminate_at_goal=False),
+}
+HER_PROFILES = deepcopy(PROFILES)
+for _p in HER_PROFILES.values():
+    _p["sampler"]["goals"] = deepcopy(_HER_GOALS)
+    _p["model"]["goal_dims"] = [0, 1]
+    _p["loss"]["terminate_at_goal"] = True
+
+
+def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> Agent:
+    """MSG (``cfg["algo"] == "msg"``) or MSG + HER (``"msg_her"``) from the profile sections of ``cfg``."""
+    algo = cfg.get("algo", "msg")
+    if algo not in ("msg", "msg_her"):
+        raise ValueError(f"algos.msg builds 'msg' or 'msg_her', got {algo!r}")
+    device = torch.device(device)
+    model, optim, loss_cfg = cfg["model"], cfg["optim"], cfg["loss"]
+    use_goal = algo == "msg_her"
+    goal_dims = model.get("goal_dims") if use_goal else None
+    impl = resolve_impl(model.get("ensemble_impl", "auto"), device)
+    actor_net = ActorNet(obs_dim, goal_dim, act_dim, model["actor_hidden"], goal_dims=goal_dims, use_goal=use_goal,
+                         device=device)
+    qvalue = EnsembleQ(model["num_critics"], obs_dim, act_dim, goal_dim, model["critic_hidden"], goal_dims=goal_dims,
+                       use_goal=use_goal, impl=impl, device=device)
+    loss = MSGLoss(actor_net, qvalue, gamma=loss_cfg["gamma"], cql_alpha=loss_cfg["cql_alpha"], beta=loss_cfg["beta"],
+                   td_weight=loss_cfg["td_weight"], bc_steps=loss_cfg["bc_steps"],
+                   target_entropy=loss_cfg.get("target_entropy"), alpha_init=loss_cfg["alpha_init"],
+                   reward=loss_cfg["reward"], terminate_at_goal=loss_cfg["terminate_at_goal"],
+                   autocast=model.get("autocast"), act_dim=act_dim).to(device)
+    optimizers = [
+        torch.optim.Adam([p for p in loss.qvalue_network_params.values(True, True) if p.requires_grad], lr=optim["critic_lr"]),
+        torch.optim.Adam(loss.actor_net.parameters(), lr=optim["actor_lr"]),
+        torch.optim.Adam([loss.log_alpha], lr=optim["alpha_lr"]),
+    ]
+    updater = SoftUpdate(loss, tau=loss_cfg["tau"])
+    return Agent(loss_module=loss, optimizers=optimizers, policy=make_actor(actor_net), target_updaters=[updater],
+                 on_step=loss.on_step)
