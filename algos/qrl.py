@@ -1,0 +1,535 @@
+r"""Quasimetric RL (QRL) — Wang, Torralba, Isola, Zhang, *Optimal Goal-Reaching Reinforcement Learning via
+Quasimetric Learning*, ICML 2023 (official code: quasimetric-learning/quasimetric-rl, IQE from
+quasimetric-learning/torch-quasimetric). Offline Maze2D configuration, written as one TorchRL ``LossModule``.
+
+The method, top to bottom as this file tells it
+================================================
+
+1. **Quasimetric head: the Interval Quasimetric Embedding (IQE).** A projected latent ``u ∈ R^{K·D}`` is split into
+   ``K`` components of ``D`` dims. Component ``k`` of ``d(u, v)`` is the Lebesgue measure of a union of intervals
+
+   .. math::  d_k(u, v) = \Big|\bigcup_{j=1}^{D} [u_{kj},\ \max(u_{kj}, v_{kj})]\Big|,
+
+   and the components are reduced by "maxmean"
+
+   .. math::  d(u, v) = \alpha \max_k d_k + (1 - \alpha)\,\frac1K \sum_k d_k, \qquad \alpha = \sigma(\alpha_{raw}),
+              \ \alpha_{raw}^{(0)} = -1.
+
+   ``d(u,u) = 0``, ``d ≥ 0`` and the triangle inequality hold by construction; ``d`` is asymmetric.
+   Closed form used here (:class:`_IntervalUnionLength`): sort the *starts* ``l_j = u_kj`` (D values, not the 2D
+   endpoints the official code sorts), carry the ends ``r_j = max(u_kj, v_kj)`` along, take a running maximum
+   ``M_j = max_{i≤j} r_(i)``; then
+
+   .. math::  d_k = M_D - l_{(1)} - \sum_{j=2}^{D} \mathrm{relu}(l_{(j)} - M_{j-1})
+
+   (extent minus gaps), evaluated as the sum of the exactly non-negative pieces
+   ``Σ_j (M_j − max(l_(j), M_(j−1)))`` so that ``d ≥ 0`` and ``d(u, u) = 0`` hold exactly in floating point.
+   The gradient is written analytically: ``∂d_k/∂l`` is −1 at every start that opens a new piece, ``∂d_k/∂r``
+   is +1 at the end that closes a piece (the running-max argmax); everything else is 0. On CPU rows are processed
+   in cache-sized chunks. Measured: ≈3.4× faster forward+backward than the endpoint-sort form at (4096, 2048).
+2. **Critic** (×2, independent: own encoder, projector, IQE α, dynamics, λ and optimizers).
+   ``z = f(s)``, ``z' = f(s')`` (one encoder call), ``d_θ(s, g) = IQE(h(f(s)), h(f(g)))`` with projector ``h``.
+   Random goals are the batch's next-state latents rolled by one: ``g_i = s'_{i-1}``.
+
+   - Global push (minimised):  :math:`L_{push} = \mathrm{mean}_i\ \mathrm{softplus}_\beta(o - d(z_i, z'_{i-1}))`,
+     ``softplus_β(x) = log(1 + e^{βx}) / β``, Maze2D ``β = 0.01``, offset ``o = 500``.
+   - Local constraint with Lagrange multiplier ``λ = softplus(λ_raw)``, ``λ_raw⁽⁰⁾ = softplus⁻¹(0.01)``:
+
+     .. math:: L_{λ} = λ \cdot \big(\mathrm{mean}_i\ \mathrm{relu}(d(z_i, z'_i) - c)^2 - ε^2\big),\quad c = 1,\ ε = 0.25.
+
+     The critic minimises ``L_λ``; ``λ_raw`` *ascends* it (a gradient-reversal op in front of λ, so the loop's single
+     backward + all optimizer steps is a descent–ascent step; λ_raw has its own AdamW, lr 1e-2, wd 0).
+   - Latent dynamics: ``ẑ' = z + T([z, a])`` (residual MLP, last layer zero-initialised so ``T`` starts as identity),
+
+     .. math:: L_{dyn} = w \cdot \mathrm{mean}_i\ \tfrac12\big(d(ẑ'_i, z'_i)^2 + d(z'_i, ẑ'_i)^2\big),\quad w = 1.
+
+     Gradients reach the encoder through both ``z`` and ``z'``.
+   - One AdamW (lr 5e-4, wd 0, constant lr, no clipping) over encoder, projector, IQE α and dynamics.
+3. **Actor** ``π(a | s, g)``: tanh-Gaussian, ``std = softplus(ρ) + 1e-4``, last layer zero-initialised; input
+   ``[s, g]``. Trained through the latent dynamics against the pessimistic maximum over critics, with the critics'
+   parameters frozen (used through detached copies) and their latents detached:
+
+   .. math:: L_{π} = \mathrm{mean}_i \max_k d_k\big(z^k_i + T_k([z^k_i, ã_i]),\ z'^k_{i-1}\big),
+             \quad ã_i \sim π(\cdot | s_i, s'_{i-1})\ \text{(reparameterised)},
+
+   plus behaviour cloning on future-state goals (``g_future`` = state ``t+k`` of the same episode,
+   ``k = 1 + Geometric(1−0.99)``): ``L_{BC} = 0.05 · (−log π(a_data | s, g_future))``. The log-density of a dataset
+   action follows the official Acme-style clipped tanh-Gaussian: for ``|a| < 0.999`` the tanh-Gaussian density, beyond
+   that the Gaussian tail mass divided by the clipped width ``1 − 0.999``. No entropy term on Maze2D.
+   AdamW, lr 3e-5. Evaluation action: the deterministic sample of TorchRL's ``TanhNormal`` (``tanh(μ)``).
+
+Networks (Maze2D, paper): Linear–ReLU MLPs, xavier-uniform weights, zero biases, no normalisation:
+encoder 4→1024→1024→1024→256; projector 256→1024→1024→2048 then IQE 64×32; dynamics [256+2]→1024×3→256 (residual);
+actor [4+4]→1024×4→2·2.  Batch 4096, 2·10⁵ gradient steps.
+
+Profiles and every deviation from the paper
+===========================================
+``paper`` is the published configuration exactly. ``quick`` must finish in ~10–15 min on one thread of a 2-core CPU
+and still learn; ``smoke`` runs in seconds and only checks the plumbing. Deviations of ``quick``:
+
+====================  ========================  ==================  ================================================
+quantity              quick                     paper               why
+====================  ========================  ==================  ================================================
+gradient steps        20 000                    200 000             CPU budget (one thread, ~10–15 min target)
+batch size            256                       4 096               CPU budget (a paper step is ~1.2–1.8 TFLOP)
+encoder / dynamics    128×3 hidden, latent 64   1024×3, latent 256  CPU budget; the size the prototype in
+                                                                    measurements.md learned with at 20k steps
+projector, IQE        128×2 → 128 = 8 × 16      1024×2 → 2048 =     CPU budget (the IQE sort dominates small
+                                                64 × 32             configs); prototype's size
+actor                 256×3                     1024×4              CPU budget
+λ_raw lr              1e-2 · 200 000 / steps    1e-2                budget-aware dual ascent (below)
+                      (= 0.1 at 20k)
+actor lr              3e-5 · 200 000 / steps    3e-5                budget-aware (below)
+                      (= 3e-4 at 20k)
+critic lr             2e-3                      5e-4                16× smaller networks, 10× fewer steps; the
+                                                                    prototype's measured working value
+BC weight             0.05                      0.05                unchanged
+====================  ========================  ==================  ================================================
+
+Measured with ``quick`` (umaze, the suite's 1M-step dataset, seed 0, ``bench.train.run``; 500 evaluation episodes
+per protocol): single-goal D4RL-normalised 125.6 ± 1.7 (97.8 % success), multi-goal 113.2 ± 2.9 (89.8 %). λ rose
+to ≈ 165 and the constraint was met (violation ≤ 0) from ≈ 11k steps. The 50-episode curve evaluations at 5k / 10k /
+15k gave single-goal −17 / −16 / −9 and multi-goal 59 / 72 / 64, so the single-goal policy formed late. Wall time
+38 min on one thread of a heavily shared machine (≈ 115 ms/step; the 10–15 min target assumes a quiet core).
+
+*Budget-aware rule for λ and the actor.* Adam moves a parameter by about ``lr`` per step whatever the gradient's
+scale, so the distance ``λ_raw`` (and the actor's weights) can travel in a run is ``≈ lr · steps``. The published
+schedule gives the dual variable a travel of ``1e-2 · 2·10⁵ = 2000`` (λ needs ≈ 100–370 on these mazes, see
+measurements.md); at 20k steps the same lr gives 200 and the constraint is still violated at the end. Keeping the
+*travel* ``lr · steps`` equal to the paper's (``optim.budget_reference_steps = 200 000``, applied to the lrs listed in
+``optim.budget_scaled``) restores the dual dynamics at any budget and reduces to the paper exactly when
+``steps = 200 000``. The factor ``max(1, reference / steps)`` is computed from ``train.steps`` in ``make_agent``, so
+it follows command-line overrides of the step count. The critic lr is not scaled by this rule (it would give 5e-3;
+untested here); it takes the value measurements.md's prototype trained with at 20k steps.
+``smoke`` (widths 32, latent 16, IQE 4×8, batch 64, 30 steps) is not meant to learn and applies no scaling.
+
+Other implementation choices (all profiles): projections ``h(z), h(z'), h(ẑ')`` are computed once per critic and
+reused by the push, constraint, dynamics and actor terms (the official code re-projects for each term; values are
+identical); the random-goal and local distances share one sort of ``h(z)``'s interval starts and the two dynamics
+directions run as one batched IQE call; the IQE is computed in float32 also under bf16 autocast; in the loss the
+actor's reparameterised sample is drawn as ``tanh(μ + σ·ξ)`` directly from the actor's ``(μ, σ)`` (the same
+distribution as TorchRL's ``TanhNormal``, whose constructor checks bounds with a host sync); the official evaluation
+"mode" (argmax of log-density over 100 samples) is replaced by TorchRL's deterministic ``tanh(μ)``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torch.func import functional_call
+from torchrl.modules import ProbabilisticActor, TanhNormal
+from torchrl.objectives import LossModule
+
+from bench.agent import Agent
+
+# ----------------------------------------------------------------------------------------------------------------------
+# 1. The Interval Quasimetric Embedding
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+_ROWS_PER_CHUNK = 8192  # CPU: rows of D values handled together, sized so a chunk's temporaries stay in L2 cache
+
+
+class _IntervalUnionLength(torch.autograd.Function):
+    r"""``|∪_j [x_j, max(x_j, y_j)]|`` along the last dim. ``x``: ``[R, D]`` starts; ``y``: ``[G, R, D]``, G partners
+    sharing the same starts (sorted once). Returns ``[G, R]``.
+
+    Forward: sort the starts, carry the ends, running max ``M``; ``length = Σ_j (M_j − max(l_(j), M_(j−1)))``
+    (= ``M_D − l_(1) − Σ_j relu(l_(j) − M_(j−1))``, but with exactly non-negative terms).
+    Backward (piecewise linear, exact almost everywhere): a start gets −1 iff it opens a piece (the first start, or a
+    positive gap before it); the end attaining the running max where a piece closes (before a gap, or at the very end)
+    gets +1; that end's gradient goes to ``y`` if the interval is non-empty (``y > x``), to ``x`` otherwise.
+    On CPU the rows are processed in cache-sized chunks; on accelerators in one piece.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        G, R, D = y.shape
+        step = R if x.device.type != "cpu" else _ROWS_PER_CHUNK
+        out = torch.empty(G, R, dtype=x.dtype, device=x.device)
+        order = torch.empty(R, D, dtype=torch.long, device=x.device)  # sort permutation of the starts
+        closer = torch.empty(G, R, D, dtype=torch.long, device=x.device)  # original index of the running-max end
+        opens = torch.empty(G, R, D - 1, dtype=torch.bool, device=x.device)  # a gap opens a new piece at sorted j
+        x_is_end = torch.empty(G, R, D, dtype=torch.bool, device=x.device)  # empty interval: its end is x
+        for i in range(0, R, step):  # out= writes straight into the saved buffers (no copies)
+            xs = x[i:i + step]
+            starts = torch.empty_like(xs)
+            o = order[i:i + step]
+            torch.sort(xs, dim=-1, out=(starts, o))
+            for g in range(G):
+                ys = y[g, i:i + step]
+                torch.ge(xs, ys, out=x_is_end[g, i:i + step])
+                running_max, arg = torch.maximum(xs, ys).gather(-1, o).cummax(dim=-1)
+                torch.gather(o, -1, arg, out=closer[g, i:i + step])
+                prev_max = running_max[:, :-1]
+                torch.gt(starts[:, 1:], prev_max, out=opens[g, i:i + step])
+                # Σ_j (M_j − max(l_(j), M_(j−1))): every term is exactly ≥ 0 in floating point, so d ≥ 0 and
+                # d(x, x) = 0 hold exactly (the algebraically equal "extent − gaps" form cancels inexactly)
+                covered = running_max[:, 1:] - torch.maximum(starts[:, 1:], prev_max)
+                torch.add(running_max[:, 0] - starts[:, 0], covered.sum(-1), out=out[g, i:i + step])
+        ctx.save_for_backward(order, closer, opens, x_is_end)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        order, closer, opens, x_is_end = ctx.saved_tensors
+        G, R, D = x_is_end.shape
+        step = R if order.device.type != "cpu" else _ROWS_PER_CHUNK
+        grad_x = torch.empty(R, D, dtype=grad_out.dtype, device=grad_out.device)
+        grad_y = torch.empty(G, R, D, dtype=grad_out.dtype, device=grad_out.device)
+        for i in range(0, R, step):
+            o = order[i:i + step]
+            g_starts_sorted = None  # summed over partners in the (shared) sorted order
+            g_x_from_ends = None
+            for g in range(G):
+                gi = grad_out[g, i:i + step, None]
+                h = opens[g, i:i + step] * gi
+                g_close = torch.cat([h, gi], -1)  # d length / d M_j = [piece closes at j]
+                g_open = torch.cat([gi, h], -1)  # −d length / d start_(j) = [piece opens at j]
+                g_starts_sorted = g_open if g_starts_sorted is None else g_starts_sorted + g_open
+                g_end = torch.zeros_like(g_close).scatter_add_(-1, closer[g, i:i + step], g_close)
+                gxe = g_end * x_is_end[g, i:i + step]
+                torch.sub(g_end, gxe, out=grad_y[g, i:i + step])
+                g_x_from_ends = gxe if g_x_from_ends is None else g_x_from_ends + gxe
+            g_start = torch.empty_like(g_starts_sorted).scatter_(-1, o, g_starts_sorted)
+            torch.sub(g_x_from_ends, g_start, out=grad_x[i:i + step])
+        return grad_x, grad_y
+
+
+def iqe_components(x: torch.Tensor, y: torch.Tensor, dim_per_component: int) -> torch.Tensor:
+    """IQE components ``d_k(x, y)``: ``x, y`` broadcastable ``[..., K·D]`` → ``[..., K]`` (computed in float32)."""
+    x, y = torch.broadcast_tensors(x.float(), y.float())
+    batch_shape, K = x.shape[:-1], x.shape[-1] // dim_per_component
+    x = x.reshape(-1, dim_per_component).contiguous()
+    y = y.reshape(1, -1, dim_per_component).contiguous()
+    return _IntervalUnionLength.apply(x, y).reshape(*batch_shape, K)
+
+
+def iqe_components_shared(x: torch.Tensor, ys: Sequence[torch.Tensor], dim_per_component: int) -> list[torch.Tensor]:
+    """``[d_k(x, y) for y in ys]`` for one source batch ``x`` ``[N, K·D]`` (the starts are sorted once)."""
+    N, K = x.shape[0], x.shape[-1] // dim_per_component
+    xr = x.float().reshape(-1, dim_per_component).contiguous()
+    yr = torch.stack([y.float() for y in ys]).reshape(len(ys), -1, dim_per_component)
+    return list(_IntervalUnionLength.apply(xr, yr).reshape(len(ys), N, K).unbind(0))
+
+
+class IQE(nn.Module):
+    r"""IQE-maxmean head: ``d = α·max_k d_k + (1−α)·mean_k d_k``, ``α = sigmoid(α_raw)``, ``α_raw⁽⁰⁾ = −1``."""
+
+    def __init__(self, num_components: int, dim_per_component: int):
+        super().__init__()
+        self.num_components = num_components
+        self.dim_per_component = dim_per_component
+        self.raw_alpha = nn.Parameter(torch.tensor(-1.0))
+
+    @property
+    def input_size(self) -> int:
+        return self.num_components * self.dim_per_component
+
+    def reduce(self, d: torch.Tensor, raw_alpha: torch.Tensor | None = None) -> torch.Tensor:
+        alpha = torch.sigmoid(self.raw_alpha if raw_alpha is None else raw_alpha)
+        return torch.lerp(d.mean(-1), d.amax(-1), alpha)
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor, raw_alpha: torch.Tensor | None = None) -> torch.Tensor:
+        """d(x, y) for broadcastable ``[..., K·D]`` inputs; ``raw_alpha`` overrides α_raw (e.g. a detached copy)."""
+        return self.reduce(iqe_components(x, y, self.dim_per_component), raw_alpha)
+
+    def from_source(self, x: torch.Tensor, ys: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        """``[d(x, y) for y in ys]`` sharing one sort of ``x``'s interval starts."""
+        return [self.reduce(d) for d in iqe_components_shared(x, ys, self.dim_per_component)]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# 2. Networks
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, zero_last: bool = False) -> nn.Sequential:
+    """Linear–ReLU MLP, xavier-uniform weights, zero biases (the official init); optionally zero last layer."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
+    if zero_last:
+        nn.init.zeros_(layers[-1].weight)
+    return nn.Sequential(*layers)
+
+
+def softplus_inverse(y: float) -> float:
+    return y if y > 20 else math.log(math.expm1(y))
+
+
+class _GradReverse(torch.autograd.Function):
+    """Identity forward, negated gradient backward: makes a minimising optimizer ascend (dual variable)."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g):
+        return -g
+
+
+class QuasimetricCritic(nn.Module):
+    """One QRL critic: encoder f, projector h, IQE head, residual latent dynamics T, and its multiplier λ_raw."""
+
+    def __init__(self, obs_dim: int, act_dim: int, m: dict, init_lambda: float):
+        super().__init__()
+        latent = m["latent_dim"]
+        self.iqe = IQE(m["iqe_components"], m["iqe_dim_per_component"])
+        self.encoder = mlp(obs_dim, m["encoder"], latent)
+        self.projector = mlp(latent, m["projector"], self.iqe.input_size)
+        self.dynamics = mlp(latent + act_dim, m["dynamics"], latent, zero_last=True)
+        self.raw_lagrange = nn.Parameter(torch.tensor(softplus_inverse(init_lambda)))
+
+    def model_parameters(self) -> list[nn.Parameter]:
+        """Everything the critic optimizer moves (all but λ_raw)."""
+        return [p for n, p in self.named_parameters() if n != "raw_lagrange"]
+
+    def lagrange_multiplier(self) -> torch.Tensor:
+        return F.softplus(self.raw_lagrange)
+
+    def distance(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """d_θ(s, g) between (batches of) states."""
+        return self.iqe(self.projector(self.encoder(s)), self.projector(self.encoder(g)))
+
+    def predict_next(self, z: torch.Tensor, a: torch.Tensor, params: dict | None = None) -> torch.Tensor:
+        inp = torch.cat([z, a.to(z.dtype)], dim=-1)
+        delta = self.dynamics(inp) if params is None else functional_call(self.dynamics, params, (inp,))
+        return z + delta
+
+
+class GoalConditionedGaussian(nn.Module):
+    """Actor backbone: ``[s, g] → (μ, softplus(ρ) + 1e-4)`` of the pre-tanh Gaussian; last layer zero-initialised."""
+
+    def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, hidden: Sequence[int]):
+        super().__init__()
+        self.act_dim = act_dim
+        self.net = mlp(obs_dim + goal_dim, hidden, 2 * act_dim, zero_last=True)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, raw_scale = self.net(torch.cat([observation, goal], dim=-1)).float().chunk(2, dim=-1)
+        return loc, F.softplus(raw_scale) + 1e-4
+
+
+def clipped_tanh_normal_log_prob(loc, scale, action, threshold: float = 0.999) -> torch.Tensor:
+    """log π(a) of a tanh-Gaussian with the official Acme-style clipping, summed over action dims.
+
+    |a| < thr: Normal(loc, scale).log_prob(atanh a) − log(1 − a²).  a ≥ thr: log P(u ≥ atanh thr) − log(1 − thr);
+    a ≤ −thr: log P(u ≤ −atanh thr) − log(1 − thr).
+    """
+    a = action.clamp(-threshold, threshold)
+    u = torch.atanh(a)
+    # Normal log-density written out (torch.distributions validates arguments with a host sync)
+    inner = (-0.5 * ((u - loc) / scale).square() - scale.log() - 0.5 * math.log(2 * math.pi)
+             - torch.log1p(-a.square()))
+    edge = math.atanh(threshold)
+    log_w = math.log(1.0 - threshold)
+    right = torch.special.log_ndtr((loc - edge) / scale) - log_w
+    left = torch.special.log_ndtr((-edge - loc) / scale) - log_w
+    lp = torch.where(a >= threshold, right, torch.where(a <= -threshold, left, inner))
+    return lp.sum(-1)
+
+
+def make_policy(actor_net: GoalConditionedGaussian) -> ProbabilisticActor:
+    """TorchRL policy: reads ``observation``, ``goal``; writes ``action`` (tanh(μ) under DETERMINISTIC)."""
+    module = TensorDictModule(actor_net, in_keys=["observation", "goal"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        out_keys=["action"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# 3. The loss
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+class QRLLoss(LossModule):
+    r"""QRL critic(s) + actor objective. ``forward(batch)`` returns, for each critic ``k``,
+    ``loss_critic{k}_push``, ``loss_critic{k}_constraint`` (λ-weighted, with gradient reversal into λ_raw),
+    ``loss_critic{k}_dynamics``, and the actor's ``loss_actor`` (pessimistic max distance through the frozen critics)
+    and ``loss_bc``; plus detached metrics (λ, α, distances, constraint violation).
+
+    Batch keys (rename with ``set_keys``): ``observation``, ``action``, ``next_observation`` (``("next",
+    "observation")``), ``goal`` (the BC goal: a future state of the same episode).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        observation: str = "observation"
+        action: str = "action"
+        next_observation: tuple = ("next", "observation")
+        goal: str = "goal"
+
+    default_keys = _AcceptedKeys
+    default_value_estimator = None
+
+    def __init__(self, critics: Sequence[QuasimetricCritic], actor: GoalConditionedGaussian, loss_cfg: dict,
+                 bf16: bool = False, compile: bool = False):
+        super().__init__()
+        self.critics = nn.ModuleList(critics)
+        self.actor = actor
+        self.beta = float(loss_cfg["softplus_beta"])
+        self.offset = float(loss_cfg["softplus_offset"])
+        self.epsilon = float(loss_cfg["epsilon"])
+        self.step_cost = float(loss_cfg["step_cost"])
+        self.dynamics_weight = float(loss_cfg["dynamics_weight"])
+        self.bc_weight = float(loss_cfg["bc_weight"])
+        self.bc_clip = float(loss_cfg.get("bc_clip", 0.999))
+        self.bf16 = bf16
+        self._terms = torch.compile(self._compute_terms) if compile else self._compute_terms
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    # -- one critic's three terms ----------------------------------------------------------------------------------
+    def _critic_terms(self, critic: QuasimetricCritic, s, s_next, a):
+        B = s.shape[0]
+        z, z_next = critic.encoder(torch.cat([s, s_next], 0)).split(B, 0)
+        z_pred = critic.predict_next(z, a)
+        p, p_next, p_pred = critic.projector(torch.cat([z, z_next, z_pred], 0)).split(B, 0)
+        # random-goal and local distances share the source p (one sort of its interval starts); the two dynamics
+        # directions run as one batched call
+        d_rand, d_local = critic.iqe.from_source(p, [p_next.roll(1, 0), p_next])
+        d_pf, d_pb = critic.iqe(torch.cat([p_pred, p_next], 0), torch.cat([p_next, p_pred], 0)).split(B, 0)
+        push = F.softplus(self.offset - d_rand, beta=self.beta).mean()
+        sq_dev = (d_local - self.step_cost).relu().square().mean()
+        violation = sq_dev - self.epsilon**2
+        lam = critic.lagrange_multiplier()
+        constraint = _GradReverse.apply(lam) * violation
+        dynamics = self.dynamics_weight * 0.5 * (d_pf.square() + d_pb.square()).mean()
+        metrics = {"lambda": lam, "violation": violation, "dist_local": d_local.mean(), "dist_random": d_rand.mean(),
+                   "dist_dynamics": d_pf.mean(), "alpha": torch.sigmoid(critic.iqe.raw_alpha)}
+        return (push, constraint, dynamics), (z, p_next), metrics
+
+    # -- actor terms -----------------------------------------------------------------------------------------------
+    def _actor_terms(self, s, s_next, g_future, a_data, critic_latents):
+        B = s.shape[0]
+        loc, scale = self.actor(torch.cat([s, s], 0), torch.cat([s_next.roll(1, 0), g_future], 0))
+        loc_pi, loc_bc = loc.split(B, 0)
+        scale_pi, scale_bc = scale.split(B, 0)
+        action = torch.tanh(loc_pi + scale_pi * torch.randn_like(loc_pi))  # reparameterised tanh-Gaussian sample
+        dists = []
+        for critic, (z, p_next) in zip(self.critics, critic_latents):
+            frozen_dyn = {n: v.detach() for n, v in critic.dynamics.named_parameters()}
+            frozen_proj = {n: v.detach() for n, v in critic.projector.named_parameters()}
+            z_pred = critic.predict_next(z.detach(), action, frozen_dyn)
+            p_pred = functional_call(critic.projector, frozen_proj, (z_pred,))
+            dists.append(critic.iqe(p_pred, p_next.detach().roll(1, 0), raw_alpha=critic.iqe.raw_alpha.detach()))
+        dist_max = torch.stack(dists, -1).amax(-1)
+        loss_actor = dist_max.mean()
+        log_prob = clipped_tanh_normal_log_prob(loc_bc, scale_bc, a_data, self.bc_clip)
+        loss_bc = -self.bc_weight * log_prob.mean()
+        return loss_actor, loss_bc, {"bc_log_prob": log_prob.mean(), "actor_std": scale_pi.mean()}
+
+    def _compute_terms(self, s, s_next, a, g_future):
+        losses, metrics, latents = {}, {}, []
+        with torch.autocast(s.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            for k, critic in enumerate(self.critics):
+                (push, constraint, dynamics), lat, m = self._critic_terms(critic, s, s_next, a)
+                losses[f"loss_critic{k}_push"] = push
+                losses[f"loss_critic{k}_constraint"] = constraint
+                losses[f"loss_critic{k}_dynamics"] = dynamics
+                metrics.update({f"critic{k}/{n}": v.detach() for n, v in m.items()})
+                latents.append(lat)
+            loss_actor, loss_bc, m = self._actor_terms(s, s_next, g_future, a, latents)
+        losses["loss_actor"] = loss_actor
+        losses["loss_bc"] = loss_bc
+        metrics.update({f"actor/{n}": v.detach() for n, v in m.items()})
+        return losses, metrics
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        losses, metrics = self._terms(
+            tensordict.get(keys.observation), tensordict.get(keys.next_observation),
+            tensordict.get(keys.action), tensordict.get(keys.goal),
+        )
+        return TensorDict({**losses, **metrics}, batch_size=[])
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# 4. Profiles and the agent
+# ----------------------------------------------------------------------------------------------------------------------
+
+_PAPER_STEPS = 200_000
+
+PROFILES: dict[str, dict] = {
+    "paper": {
+        "train": {"steps": _PAPER_STEPS, "batch_size": 4096, "eval_every": 20_000, "log_every": 1000},
+        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
+        "model": {"num_critics": 2, "encoder": [1024, 1024, 1024], "latent_dim": 256, "projector": [1024, 1024],
+                  "iqe_components": 64, "iqe_dim_per_component": 32, "dynamics": [1024, 1024, 1024],
+                  "actor": [1024, 1024, 1024, 1024], "bf16": False, "compile": False},
+        "optim": {"critic_lr": 5e-4, "lambda_lr": 1e-2, "actor_lr": 3e-5, "weight_decay": 0.0,
+                  "budget_reference_steps": None, "budget_scaled": []},
+        "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
+                 "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.05, "bc_clip": 0.999},
+    },
+    "quick": {
+        "train": {"steps": 20_000, "batch_size": 256, "eval_every": 5_000, "log_every": 250},
+        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
+        "model": {"num_critics": 2, "encoder": [128, 128, 128], "latent_dim": 64, "projector": [128, 128],
+                  "iqe_components": 8, "iqe_dim_per_component": 16, "dynamics": [128, 128, 128],
+                  "actor": [256, 256, 256], "bf16": False, "compile": False},
+        "optim": {"critic_lr": 2e-3, "lambda_lr": 1e-2, "actor_lr": 3e-5, "weight_decay": 0.0,
+                  "budget_reference_steps": _PAPER_STEPS, "budget_scaled": ["lambda_lr", "actor_lr"]},
+        "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
+                 "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.05, "bc_clip": 0.999},
+    },
+    "smoke": {
+        "train": {"steps": 30, "batch_size": 64, "eval_every": 30, "log_every": 10},
+        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
+        "model": {"num_critics": 2, "encoder": [32], "latent_dim": 16, "projector": [32],
+                  "iqe_components": 4, "iqe_dim_per_component": 8, "dynamics": [32],
+                  "actor": [32], "bf16": False, "compile": False},
+        "optim": {"critic_lr": 5e-4, "lambda_lr": 1e-2, "actor_lr": 3e-5, "weight_decay": 0.0,
+                  "budget_reference_steps": None, "budget_scaled": []},
+        "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
+                 "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.05, "bc_clip": 0.999},
+    },
+}
+
+
+def effective_lrs(cfg: dict) -> dict[str, float]:
+    """The learning rates ``make_agent`` uses: the budget rule ``lr · max(1, reference_steps / steps)`` for the lrs in
+    ``optim.budget_scaled`` (none in ``paper``), the configured value for the others."""
+    o = cfg["optim"]
+    ref = o.get("budget_reference_steps")
+    factor = max(1.0, ref / cfg["train"]["steps"]) if ref else 1.0
+    return {k: o[k] * (factor if k in o.get("budget_scaled", []) else 1.0)
+            for k in ("critic_lr", "lambda_lr", "actor_lr")}
+
+
+def build_loss(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> QRLLoss:
+    m, lc = cfg["model"], cfg["loss"]
+    critics = [QuasimetricCritic(obs_dim, act_dim, m, lc["init_lambda"]) for _ in range(m["num_critics"])]
+    actor = GoalConditionedGaussian(obs_dim, goal_dim, act_dim, m["actor"])
+    return QRLLoss(critics, actor, lc, bf16=m.get("bf16", False), compile=m.get("compile", False)).to(device)
+
+
+def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> Agent:
+    """QRL agent per docs/interfaces.md: per critic one AdamW (model) + one AdamW (λ_raw, ascent); one for the actor."""
+    loss = build_loss(cfg, obs_dim, goal_dim, act_dim, device)
+    lrs, wd = effective_lrs(cfg), cfg["optim"]["weight_decay"]
+    optimizers: list[torch.optim.Optimizer] = []
+    for critic in loss.critics:
+        optimizers.append(torch.optim.AdamW(critic.model_parameters(), lr=lrs["critic_lr"], weight_decay=wd))
+        optimizers.append(torch.optim.AdamW([critic.raw_lagrange], lr=lrs["lambda_lr"], weight_decay=0.0))
+    optimizers.append(torch.optim.AdamW(loss.actor.parameters(), lr=lrs["actor_lr"], weight_decay=wd))
+    return Agent(loss_module=loss, optimizers=optimizers, policy=make_policy(loss.actor))

@@ -1,0 +1,492 @@
+"""QRL (algos/qrl.py): the IQE against an independent brute force, quasimetric properties, the dual ascent of λ,
+the shortest-path theory on a small directed graph, gradient routing, the policy contract, and maze checks."""
+from __future__ import annotations
+
+import copy
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import spearmanr
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import TanhNormal
+
+from algos import qrl
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# an independent brute force: the Lebesgue measure of a union of intervals by an elementary-segment sweep
+# ----------------------------------------------------------------------------------------------------------------------
+
+def union_length_bruteforce(x: np.ndarray, y: np.ndarray) -> float:
+    """|∪_j [x_j, y_j]| over the non-empty intervals (x_j < y_j): cut the line at every endpoint and add the
+    elementary segments whose midpoint some interval covers."""
+    intervals = [(a, b) for a, b in zip(x.tolist(), y.tolist()) if a < b]
+    cuts = sorted({p for iv in intervals for p in iv})
+    total = 0.0
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        mid = 0.5 * (lo + hi)
+        if any(a <= mid < b for a, b in intervals):
+            total += hi - lo
+    return total
+
+
+def iqe_bruteforce(x: np.ndarray, y: np.ndarray, dims: int) -> np.ndarray:
+    """Components [N, K] of IQE for x, y [N, K·dims]."""
+    n, k = x.shape[0], x.shape[1] // dims
+    xr, yr = x.reshape(n, k, dims), y.reshape(n, k, dims)
+    return np.array([[union_length_bruteforce(xr[i, j], yr[i, j]) for j in range(k)] for i in range(n)])
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "integer_ties"])
+@pytest.mark.parametrize("rows_per_chunk", [8192, 5])  # 5: exercises the CPU chunk loop with a ragged last chunk
+def test_iqe_components_equal_bruteforce_union_of_intervals(kind, rows_per_chunk, monkeypatch):
+    monkeypatch.setattr(qrl, "_ROWS_PER_CHUNK", rows_per_chunk)
+    g = torch.Generator().manual_seed(1)
+    if kind == "gaussian":
+        x, y = torch.randn(13, 4 * 8, generator=g), torch.randn(13, 4 * 8, generator=g)
+    else:  # many exact ties between starts, ends and empty intervals
+        x = torch.randint(0, 4, (13, 4 * 8), generator=g).float()
+        y = torch.randint(0, 4, (13, 4 * 8), generator=g).float()
+    ours = qrl.iqe_components(x, y, 8).numpy()
+    brute = iqe_bruteforce(x.numpy().astype(np.float64), y.numpy().astype(np.float64), 8)
+    assert brute.max() > 1.0  # non-trivial unions
+    np.testing.assert_allclose(ours, brute, rtol=1e-5, atol=1e-5)
+
+
+def test_iqe_shared_source_equals_separate_calls_and_broadcasting():
+    g = torch.Generator().manual_seed(2)
+    x, y1, y2 = (torch.randn(6, 3 * 16, generator=g) for _ in range(3))
+    a, b = qrl.iqe_components_shared(x, [y1, y2], 16)
+    torch.testing.assert_close(a, qrl.iqe_components(x, y1, 16))
+    torch.testing.assert_close(b, qrl.iqe_components(x, y2, 16))
+    pd = qrl.iqe_components(x[:, None], x[None], 16)  # pairwise [6, 6, 3] by broadcasting
+    torch.testing.assert_close(pd[2, 4], qrl.iqe_components(x[2], x[4], 16))
+    assert pd.shape == (6, 6, 3)
+
+
+def test_iqe_custom_backward_passes_gradcheck():
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(7, 16, dtype=torch.float64, generator=g, requires_grad=True)
+    y1 = torch.randn(2, 7, 16, dtype=torch.float64, generator=g, requires_grad=True)  # two partners share x's sort
+    assert torch.autograd.gradcheck(qrl._IntervalUnionLength.apply, (x, y1), eps=1e-6, atol=1e-5)
+
+
+def test_iqe_gradient_equals_autograd_of_plain_formula():
+    """The analytic backward against autograd through a plain sort + cummax formulation of the same value."""
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(64, 128, generator=g, requires_grad=True)
+    y = torch.randn(64, 128, generator=g, requires_grad=True)
+    w = torch.randn(64, 4, generator=g)
+    ours = qrl.iqe_components(x, y, 32)
+    gx, gy = torch.autograd.grad((ours * w).sum(), [x, y])
+    s, o = x.unflatten(-1, (4, 32)).sort(-1)
+    m = torch.maximum(x, y).unflatten(-1, (4, 32)).gather(-1, o).cummax(-1).values
+    plain = m[..., -1] - s[..., 0] - (s[..., 1:] - m[..., :-1]).clamp_min(0).sum(-1)
+    px, py = torch.autograd.grad((plain * w).sum(), [x, y])
+    torch.testing.assert_close(ours, plain)
+    torch.testing.assert_close(gx, px)
+    torch.testing.assert_close(gy, py)
+
+
+def test_iqe_maxmean_reduction_and_alpha_init():
+    head = qrl.IQE(4, 8)
+    assert head.raw_alpha.item() == -1.0
+    g = torch.Generator().manual_seed(5)
+    x, y = torch.randn(10, 32, generator=g), torch.randn(10, 32, generator=g)
+    comps = torch.tensor(iqe_bruteforce(x.numpy().astype(np.float64), y.numpy().astype(np.float64), 8),
+                         dtype=torch.float32)
+    alpha = 1 / (1 + np.exp(1.0))
+    expected = alpha * comps.max(-1).values + (1 - alpha) * comps.mean(-1)
+    torch.testing.assert_close(head(x, y), expected, rtol=1e-5, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# quasimetric properties (hypothesis)
+# ----------------------------------------------------------------------------------------------------------------------
+
+_vec = st.lists(st.floats(-5, 5, allow_nan=False, width=32), min_size=16, max_size=16)
+
+
+@settings(max_examples=60, deadline=None)
+@given(_vec, _vec, _vec)
+def test_iqe_is_a_quasimetric(a, b, c):
+    head = qrl.IQE(2, 8)
+    x, y, z = (torch.tensor(v).view(1, 16) for v in (a, b, c))
+    assert head(x, x).item() == 0.0
+    assert head(x, y).item() >= 0.0
+    assert head(x, z).item() <= head(x, y).item() + head(y, z).item() + 1e-4
+
+
+def test_iqe_is_asymmetric():
+    head = qrl.IQE(1, 4)
+    x = torch.tensor([[0.0, 0.0, 0.0, 0.0]])
+    y = torch.tensor([[1.0, 2.0, 0.0, 0.0]])
+    # components: [0,1]∪[0,2] → 2 one way, empty the other way
+    assert head(x, y).item() == pytest.approx(2.0)
+    assert head(y, x).item() == 0.0
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# the loss: λ ascent, gradient routing, policy contract, profiles
+# ----------------------------------------------------------------------------------------------------------------------
+
+def _smoke_cfg(**loss_overrides) -> dict:
+    cfg = copy.deepcopy(qrl.PROFILES["smoke"])
+    cfg["algo"] = "qrl"
+    cfg["loss"].update(loss_overrides)
+    return cfg
+
+
+def _batch(b: int = 64, seed: int = 0, same_next: bool = False) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(b, 4, generator=g)
+    nxt = obs.clone() if same_next else torch.randn(b, 4, generator=g) * 5
+    return TensorDict({"observation": obs, "action": torch.rand(b, 2, generator=g) * 2 - 1,
+                       ("next", "observation"): nxt, "goal": torch.randn(b, 4, generator=g)}, [b])
+
+
+def _step(agent, batch) -> TensorDict:
+    for opt in agent.optimizers:
+        opt.zero_grad(set_to_none=True)
+    out = agent.loss_module(batch)
+    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    for opt in agent.optimizers:
+        opt.step()
+    return out
+
+
+def test_lambda_rises_while_violated_and_falls_when_slack():
+    torch.manual_seed(0)
+    agent = qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu")
+    lam0 = [c.lagrange_multiplier().item() for c in agent.loss_module.critics]
+    assert lam0 == pytest.approx([0.01, 0.01])
+    violated = _batch(same_next=False)  # far-apart s, s': d(s, s') ≫ 1 once the push has spread the latents
+    lam_opts = [o for o in agent.optimizers if any(p is c.raw_lagrange for c in agent.loss_module.critics
+                                                   for p in o.param_groups[0]["params"])]
+    raw0 = [c.raw_lagrange.item() for c in agent.loss_module.critics]
+    trace = []
+    for _ in range(30):
+        out = _step(agent, violated)
+        assert (out["critic0/violation"] > 0) and (out["critic1/violation"] > 0)
+        trace.append([c.lagrange_multiplier().item() for c in agent.loss_module.critics])
+    assert np.all(np.diff(np.array([lam0] + trace), axis=0) > 0)  # λ rises at every step while violated
+    # Adam with a constant-sign gradient moves λ_raw by ≲ lr (1e-2) per step: measured 0.246–0.249 in 30 steps
+    moved = [c.raw_lagrange.item() - r for c, r in zip(agent.loss_module.critics, raw0)]
+    assert all(0.2 <= m <= 0.31 for m in moved), moved
+    lam_hi = trace[-1]
+    # slack: s' = s gives d(s, s') = 0, violation = −ε² < 0 → the dual gradient flips sign at once (exactly
+    # ε²·σ(λ_raw) on λ_raw) and λ falls at every step. The λ optimizers' Adam state is reset first: the violated
+    # phase's moments (gradients ~10⁴× larger) would otherwise keep λ drifting up for many steps.
+    for opt in lam_opts:
+        opt.state.clear()
+    slack = _batch(same_next=True)
+    trace = [lam_hi]
+    for _ in range(10):
+        for opt in agent.optimizers:
+            opt.zero_grad(set_to_none=True)
+        out = agent.loss_module(slack)
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        for c in agent.loss_module.critics:
+            assert c.raw_lagrange.grad.item() == pytest.approx(0.25**2 * torch.sigmoid(c.raw_lagrange).item(),
+                                                               rel=1e-4)
+        for opt in lam_opts:
+            opt.step()
+        assert out["critic0/violation"].item() == pytest.approx(-0.25**2)
+        trace.append([c.lagrange_multiplier().item() for c in agent.loss_module.critics])
+    trace = np.array(trace)
+    assert np.all(np.diff(trace, axis=0) < 0), trace[[0, -1]]
+
+
+def test_constraint_gradient_signs_descent_for_critic_ascent_for_lambda():
+    torch.manual_seed(0)
+    loss = qrl.build_loss(_smoke_cfg(), 4, 4, 2, "cpu")
+    out = loss(_batch())
+    critic = loss.critics[0]
+    (out["loss_critic0_constraint"]).backward()
+    violation = out["critic0/violation"].item()
+    lam = critic.lagrange_multiplier().item()
+    dlam_draw = torch.sigmoid(critic.raw_lagrange).item()
+    # d(−λ·v)/dλ_raw = −v·σ(λ_raw): gradient descent on λ_raw then *raises* λ when v > 0 (ascent on L)
+    assert critic.raw_lagrange.grad.item() == pytest.approx(-violation * dlam_draw, rel=1e-5)
+    # the critic sees +λ·∂v/∂θ: compare with the gradient of λ·v computed directly
+    enc_grad = critic.encoder[0].weight.grad.clone()
+    critic.zero_grad()
+    d_local = critic.distance(_batch()["observation"], _batch()["next", "observation"])
+    (lam * ((d_local - 1).relu().square().mean() - 0.25**2)).backward()
+    torch.testing.assert_close(enc_grad, critic.encoder[0].weight.grad, rtol=1e-4, atol=1e-7)
+
+
+def test_gradient_routing_between_terms():
+    torch.manual_seed(0)
+    agent = qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu")
+    batch = _batch()
+    for _ in range(5):  # at init T is the identity (zero last layer), so the actor term has no action gradient yet
+        _step(agent, batch)
+    loss = agent.loss_module
+    critic_params = [p for c in loss.critics for p in c.parameters()]
+    actor_params = list(loss.actor.parameters())
+
+    def grads(key):
+        loss.zero_grad(set_to_none=True)
+        loss(batch)[key].backward()
+        return ([p.grad is not None and p.grad.abs().sum().item() > 0 for p in critic_params],
+                [p.grad is not None and p.grad.abs().sum().item() > 0 for p in actor_params])
+
+    c, a = grads("loss_actor")  # critic frozen for the actor term
+    assert not any(c) and any(a)
+    c, a = grads("loss_bc")
+    assert not any(c) and any(a)
+    c, a = grads("loss_critic0_push")  # critic 0's encoder/projector/α only; not critic 1, not the actor
+    n0 = len(list(loss.critics[0].parameters()))
+    assert any(c[:n0]) and not any(c[n0:]) and not any(a)
+    c, a = grads("loss_critic1_dynamics")  # reaches critic 1's dynamics and encoder
+    crit1 = dict(loss.critics[1].named_parameters())
+    assert crit1["dynamics.0.weight"].grad.abs().sum() > 0 and crit1["encoder.0.weight"].grad.abs().sum() > 0
+    assert not any(a)
+
+
+def test_loss_equals_a_straightforward_implementation():
+    """Every loss term equals the official computation structure (projector re-applied per distance, endpoint-sort
+    IQE through plain autograd, separate actor calls): reused projections and the custom IQE change nothing."""
+    perf = pytest.importorskip("bench.perf.qrl")
+    torch.manual_seed(0)
+    agent = qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu")
+    for _ in range(3):
+        _step(agent, _batch())
+    ours = agent.loss_module
+    ref = perf.OfficialStructureLoss(list(ours.critics), ours.actor, qrl.PROFILES["smoke"]["loss"])
+    batch = _batch(seed=1)
+    torch.manual_seed(1)
+    a = ours(batch)
+    torch.manual_seed(1)
+    b = ref(batch)
+    keys = [k for k in a.keys() if k.startswith("loss_")]
+    assert len(keys) == 8
+    for k in keys:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-5)
+    ga = torch.autograd.grad(sum(a[k] for k in keys), list(ours.parameters()), allow_unused=True)
+    gb = torch.autograd.grad(sum(b[k] for k in keys), list(ours.parameters()), allow_unused=True)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+
+
+def test_dynamics_starts_as_identity_and_actor_starts_centred():
+    torch.manual_seed(0)
+    loss = qrl.build_loss(_smoke_cfg(), 4, 4, 2, "cpu")
+    z = torch.randn(5, 16)
+    torch.testing.assert_close(loss.critics[0].predict_next(z, torch.rand(5, 2)), z)
+    loc, scale = loss.actor(torch.randn(5, 4), torch.randn(5, 4))
+    assert torch.all(loc == 0) and torch.allclose(scale, torch.full_like(scale, np.log(2) + 1e-4))
+
+
+def test_bc_log_prob_matches_torchrl_tanh_normal_inside_the_clip():
+    g = torch.Generator().manual_seed(6)
+    loc, scale = torch.randn(50, 2, generator=g), torch.rand(50, 2, generator=g) + 0.1
+    a = torch.rand(50, 2, generator=g) * 1.8 - 0.9
+    ours = qrl.clipped_tanh_normal_log_prob(loc, scale, a)
+    theirs = TanhNormal(loc, scale, low=-1.0, high=1.0).log_prob(a)
+    torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-4)
+    # at the boundary: finite, equal to the Gaussian tail mass over the clipped width
+    edge = qrl.clipped_tanh_normal_log_prob(torch.zeros(1, 1), torch.ones(1, 1), torch.ones(1, 1))
+    tail = torch.distributions.Normal(0.0, 1.0).cdf(torch.tensor(-np.arctanh(0.999))).log() - np.log(1e-3)
+    torch.testing.assert_close(edge, tail.view(1).float(), rtol=1e-4, atol=1e-4)
+
+
+def test_policy_contract_and_deterministic_mode():
+    torch.manual_seed(0)
+    agent = qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu")
+    for _ in range(3):
+        _step(agent, _batch())
+    td = TensorDict({"observation": torch.randn(8, 4), "goal": torch.randn(8, 4)}, [8])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a1 = agent.policy(td.clone())["action"]
+        a2 = agent.policy(td.clone())["action"]
+    loc, _ = agent.loss_module.actor(td["observation"], td["goal"])
+    assert a1.shape == (8, 2) and torch.equal(a1, a2)
+    torch.testing.assert_close(a1, torch.tanh(loc))
+    with set_exploration_type(ExplorationType.RANDOM):
+        a3 = agent.policy(td.clone())["action"]
+    assert a3.abs().max() <= 1 and not torch.equal(a3, a1)
+
+
+def test_outputs_finite_and_optimizers_cover_every_parameter_once():
+    torch.manual_seed(0)
+    agent = qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu")
+    out = _step(agent, _batch())
+    keys = {k for k in out.keys() if k.startswith("loss_")}
+    assert keys == {f"loss_critic{k}_{t}" for k in (0, 1) for t in ("push", "constraint", "dynamics")} | {
+        "loss_actor", "loss_bc"}
+    assert all(torch.isfinite(v).all() for v in out.values())
+    in_opts = [p for o in agent.optimizers for g in o.param_groups for p in g["params"]]
+    assert len(in_opts) == len({id(p) for p in in_opts}) == len(list(agent.loss_module.parameters()))
+    assert all(g["weight_decay"] == 0.0 for o in agent.optimizers for g in o.param_groups)
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="no CUDA device on this machine"))])
+def test_runs_on_device_and_bf16(device):
+    cfg = _smoke_cfg()
+    cfg["model"]["bf16"] = True
+    agent = qrl.make_agent(cfg, 4, 4, 2, device)
+    out = _step(agent, _batch().to(device))
+    assert all(torch.isfinite(v).all() and v.device.type == device for v in out.values())
+
+
+def test_profiles_paper_is_published_and_quick_budget_rule():
+    p = qrl.PROFILES["paper"]
+    assert p["train"]["batch_size"] == 4096 and p["train"]["steps"] == 200_000
+    assert p["model"]["encoder"] == [1024] * 3 and p["model"]["latent_dim"] == 256
+    assert p["model"]["projector"] == [1024] * 2 and p["model"]["dynamics"] == [1024] * 3
+    assert p["model"]["iqe_components"] * p["model"]["iqe_dim_per_component"] == 2048
+    assert p["model"]["iqe_dim_per_component"] == 32 and p["model"]["actor"] == [1024] * 4
+    assert p["loss"] == {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
+                         "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.05, "bc_clip": 0.999}
+    assert qrl.effective_lrs(p) == {"critic_lr": 5e-4, "lambda_lr": 1e-2, "actor_lr": 3e-5}
+    q = copy.deepcopy(qrl.PROFILES["quick"])
+    lrs = qrl.effective_lrs(q)
+    assert lrs["lambda_lr"] == pytest.approx(1e-2 * 200_000 / q["train"]["steps"])
+    q["train"]["steps"] = 200_000  # the rule reduces to the paper at the paper's budget
+    assert qrl.effective_lrs(q)["lambda_lr"] == pytest.approx(1e-2)
+    for name in ("paper", "quick", "smoke"):
+        prof = qrl.PROFILES[name]
+        assert {"train", "sampler", "model", "optim", "loss"} <= set(prof)
+        assert prof["sampler"]["goals"] == {"goal": {"kind": "future", "gamma": 0.99}}
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# theory: on a deterministic directed graph with unit costs QRL's critic recovers shortest-path distances
+# ----------------------------------------------------------------------------------------------------------------------
+
+# measured bounds (see the test docstrings); a few hundredths below the worst measured seed
+GRAPH_BOUNDS = {"fast_rho": 0.8, "fast_mae": 0.75, "slow_rho": 0.92, "slow_mae": 0.9}
+
+
+def _graph():
+    """12 nodes: a one-way ring 0→1→…→11→0 plus one-way chords; true distances by BFS."""
+    n = 12
+    edges = [(i, (i + 1) % n) for i in range(n)] + [(0, 6), (3, 9), (8, 2)]
+    adj = {i: [b for a, b in edges if a == i] for i in range(n)}
+    dist = np.full((n, n), np.inf)
+    for s in range(n):
+        dist[s, s] = 0
+        q = deque([s])
+        while q:
+            u = q.popleft()
+            for v in adj[u]:
+                if dist[s, v] == np.inf:
+                    dist[s, v] = dist[s, u] + 1
+                    q.append(v)
+    return n, np.array(edges), dist
+
+
+def train_graph_critic(steps: int, seed: int = 0, lr: float = 3e-3, lambda_lr: float = 0.1):
+    """Critic only (push + λ-constraint; no dynamics, no actor) on uniformly sampled edges of ``_graph()``."""
+    n, edges, dist = _graph()
+    torch.manual_seed(seed)
+    cfg = _smoke_cfg(softplus_beta=0.1, softplus_offset=15.0, dynamics_weight=0.0)  # online defaults: d* ≤ 15
+    cfg["model"].update({"num_critics": 1, "encoder": [64, 64], "latent_dim": 32, "projector": [64],
+                         "iqe_components": 8, "iqe_dim_per_component": 8})
+    loss = qrl.build_loss(cfg, n, n, 1, "cpu")
+    critic = loss.critics[0]
+    opt = torch.optim.AdamW(critic.model_parameters(), lr=lr, weight_decay=0.0)
+    opt_lam = torch.optim.AdamW([critic.raw_lagrange], lr=lambda_lr, weight_decay=0.0)
+    eye = torch.eye(n)
+    g = torch.Generator().manual_seed(seed)
+    edges_t = torch.as_tensor(edges)
+    for _ in range(steps):
+        e = edges_t[torch.randint(0, len(edges), (256,), generator=g)]
+        (push, constraint, _), _, _ = loss._critic_terms(critic, eye[e[:, 0]], eye[e[:, 1]], torch.zeros(256, 1))
+        opt.zero_grad()
+        opt_lam.zero_grad()
+        (push + constraint).backward()
+        opt.step()
+        opt_lam.step()
+    with torch.no_grad():
+        learned = critic.distance(eye[:, None].expand(n, n, n), eye[None].expand(n, n, n)).numpy()
+    off = ~np.eye(n, dtype=bool)
+    rho = spearmanr(learned[off], dist[off]).statistic
+    mae = np.abs(learned[off] - dist[off]).mean()
+    return learned, dist, rho, mae
+
+
+def test_critic_recovers_shortest_paths_on_a_directed_graph():
+    """Measured at 800 steps, seeds 0 / 1 / 2: Spearman 0.887 / 0.836 / 0.826, mean |error| 0.60 / 0.65 / 0.64."""
+    learned, dist, rho, mae = train_graph_critic(steps=800)
+    assert np.all(np.diag(learned) == 0.0)
+    assert rho >= GRAPH_BOUNDS["fast_rho"], (rho, mae)
+    assert mae <= GRAPH_BOUNDS["fast_mae"], (rho, mae)
+    assert learned[0, 6] < 2.0 < learned[6, 0]  # chord 0→6 is one-way: d*(0,6) = 1, d*(6,0) = 6
+
+
+@pytest.mark.slow
+def test_critic_recovers_shortest_paths_on_a_directed_graph_long():
+    """Measured at 3000 steps, seeds 0 / 1: Spearman 0.961 / 0.935, mean |error| 0.72 / 0.81 (the error grows with
+    training: the ε = 0.25 slack lets one-step distances settle near 1.25, so long paths come out longer)."""
+    learned, dist, rho, mae = train_graph_critic(steps=3000)
+    assert rho >= GRAPH_BOUNDS["slow_rho"], (rho, mae)
+    assert mae <= GRAPH_BOUNDS["slow_mae"], (rho, mae)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# maze checks (fixtures from tests/conftest.py: a real 30k-step umaze dataset; bench.train / bench.config)
+# ----------------------------------------------------------------------------------------------------------------------
+
+def test_learned_distance_tracks_maze_geodesic(umaze_data):
+    """Critic-only training with the real sampler on umaze: d(s, g) orders state pairs like cell-BFS distance."""
+    replay = pytest.importorskip("bench.replay")
+    mazes = pytest.importorskip("bench.mazes")
+    torch.manual_seed(0)
+    cfg = _smoke_cfg()
+    cfg["model"].update({"num_critics": 1, "encoder": [128, 128], "latent_dim": 64, "projector": [128],
+                         "iqe_components": 8, "iqe_dim_per_component": 16})
+    loss = qrl.build_loss(cfg, 4, 4, 2, "cpu")
+    critic = loss.critics[0]
+    opt = torch.optim.AdamW(critic.model_parameters(), lr=2e-3, weight_decay=0.0)
+    opt_lam = torch.optim.AdamW([critic.raw_lagrange], lr=0.1, weight_decay=0.0)
+    sampler = replay.GoalConditionedSampler(umaze_data, {"goal": {"kind": "future", "gamma": 0.99}}, 256, seed=0)
+    for _ in range(800):
+        b = sampler.sample()
+        (push, constraint, dynamics), _, _ = loss._critic_terms(critic, b["observation"], b["next", "observation"],
+                                                                 b["action"])
+        opt.zero_grad()
+        opt_lam.zero_grad()
+        (push + constraint + dynamics).backward()
+        opt.step()
+        opt_lam.step()
+    g = torch.Generator().manual_seed(1)
+    obs = umaze_data["observation"]
+    i = torch.randint(0, obs.shape[0], (2000,), generator=g)
+    j = torch.randint(0, obs.shape[0], (2000,), generator=g)
+    with torch.no_grad():
+        d = critic.distance(obs[i], obs[j]).numpy()
+    geo = mazes.geodesic_distance("umaze", obs[i, :2].numpy(), obs[j, :2].numpy())
+    rho = spearmanr(d, geo).statistic
+    print(f"umaze critic-only: Spearman(d, geodesic) = {rho:.3f}")
+    assert rho >= 0.85, rho  # measured 0.899 (seed 0, 800 steps, 30k-step umaze)
+
+
+@pytest.mark.slow
+def test_qrl_smoke_run_beats_random(umaze_name, tmp_path: Path):
+    """A shortened quick-profile run on the session's umaze dataset beats the untrained (centred) policy."""
+    config = pytest.importorskip("bench.config")
+    train = pytest.importorskip("bench.train")
+    common = ["dataset.size=30000", "eval.episodes=100", "train.eval_every=0"]
+    cfg = config.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=5000"])
+    rec = train.run(cfg, tmp_path / "qrl.json", quiet=True)
+    cfg0 = config.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=0"])
+    rec0 = train.run(cfg0, tmp_path / "qrl0.json", quiet=True)
+    assert rec["status"] == "ok", rec.get("failure")
+    trained = rec["metrics"]["multi_goal"]["normalized_d4rl"]
+    untrained = rec0["metrics"]["multi_goal"]["normalized_d4rl"]
+    se = rec["metrics"]["multi_goal"]["normalized_d4rl_se"] + rec0["metrics"]["multi_goal"]["normalized_d4rl_se"]
+    assert trained > untrained + 2 * se, (trained, untrained, se)
+    evaluate = pytest.importorskip("bench.evaluate")
+    rand = evaluate.evaluate(evaluate.random_policy(0), "umaze", "multi_goal", 100, seed=cfg["eval"]["seed"])
+    assert trained > rand["normalized_d4rl"] + 2 * (rec["metrics"]["multi_goal"]["normalized_d4rl_se"]
+                                                     + rand["normalized_d4rl_se"]), (trained, rand)
