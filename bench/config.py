@@ -29,7 +29,7 @@ def base_config(profile: str) -> dict:
         "dataset": {"size": None, "seed": 0, "root": None},
         "train": {"steps": 1000, "batch_size": 256, "eval_every": 0, "log_every": 100, "checkpoint_every": 0},
         "sampler": {"goals": {}, "success_radius": 0.45},
-        "eval": {"protocols": ["single_goal", "multi_goal"], "episodes": _EVAL_EPISODES[profile],
+        "eval": {"protocols": None, "episodes": _EVAL_EPISODES[profile],  # None: every protocol the maze has
                  "curve_episodes": _CURVE_EPISODES[profile], "seed": 10_000},
         "logger": {"backend": "csv"},
     }
@@ -98,4 +98,7 @@ def resolve(algo: str, maze: str, profile: str, seed: int = 0, overrides: Iterab
         apply_override(cfg, assignment)
     if cfg["maze"] not in MAZES:
         raise ValueError(f"unknown maze {cfg['maze']!r}; valid: {', '.join(MAZES)}")
+    if cfg["eval"]["protocols"] is None:
+        has_tasks = bool(MAZES[cfg["maze"]].ogbench_tasks)
+        cfg["eval"]["protocols"] = ["single_goal", "multi_goal"] + (["ogbench_tasks"] if has_tasks else [])
     return cfg

@@ -116,6 +116,8 @@ def test_overrides_parse_values():
                                                               "device=cpu", "eval.protocols=[\"single_goal\"]"])
     assert cfg["train"]["steps"] == 7 and cfg["model"]["hidden"] == [8, 8] and cfg["device"] == "cpu"
     assert cfg["dataset"]["size"] == 30_000
+    assert config.resolve("gcbc", "umaze", "smoke")["eval"]["protocols"] == ["single_goal", "multi_goal"]
+    assert config.resolve("gcbc", "large", "smoke")["eval"]["protocols"][-1] == "ogbench_tasks"
     assert config.config_hash(cfg) != config.config_hash(config.resolve("gcbc", "umaze", "smoke"))
 
 
