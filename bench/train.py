@@ -82,6 +82,23 @@ def evaluate_all(agent, cfg: dict, episodes: int, local_ref: dict, device) -> di
     return metrics
 
 
+def update(agent, batch):
+    """One gradient step: sum the ``loss_*`` terms, one backward, every optimizer, every target updater.
+
+    Returns ``(out, loss_keys, total)`` (the loss module's TensorDict, the summed keys, the summed loss)."""
+    out = agent.loss_module(batch)
+    loss_keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
+    total = sum(out.get(k) for k in loss_keys)
+    for opt in agent.optimizers:
+        opt.zero_grad(set_to_none=True)
+    total.backward()
+    for opt in agent.optimizers:
+        opt.step()
+    for updater in agent.target_updaters:
+        updater.step()
+    return out, loss_keys, total
+
+
 def _curve_point(step: int, metrics: dict) -> dict:
     point = {"step": step}
     for protocol, values in metrics.items():
@@ -160,17 +177,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
         with progress:
             task = progress.add_task("train", total=steps, completed=start_step, info="")
             for step in range(start_step, steps):
-                batch = sampler.sample()
-                out = agent.loss_module(batch)
-                loss_keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
-                total = sum(out.get(k) for k in loss_keys)
-                for opt in agent.optimizers:
-                    opt.zero_grad(set_to_none=True)
-                total.backward()
-                for opt in agent.optimizers:
-                    opt.step()
-                for updater in agent.target_updaters:
-                    updater.step()
+                out, loss_keys, total = update(agent, sampler.sample())
                 if agent.on_step is not None:
                     agent.on_step(step + 1)
                 first_bad = torch.where((first_bad < 0) & ~torch.isfinite(total.detach()),

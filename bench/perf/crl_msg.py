@@ -20,11 +20,14 @@ import json
 import time
 
 import torch
+
 from tensordict import TensorDict
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
 
 from algos import crl, msg
+from bench.perf.common import gemm_peak_gflops
+from bench.train import update
 
 
 class MatmulFlops(TorchDispatchMode):
@@ -60,13 +63,6 @@ def _timeit(fn, reps: int, warmup: int = 2) -> float:
     return _median(times)
 
 
-def gemm_peak_gflops(dtype=torch.float32, n: int = 4096, reps: int = 3) -> float:
-    a = torch.randn(n, n, dtype=dtype)
-    b = torch.randn(n, n, dtype=dtype)
-    t = _timeit(lambda: torch.mm(a, b), reps, warmup=1)
-    return 2 * n**3 / t / 1e9
-
-
 def _batch(b: int, device="cpu") -> TensorDict:
     g = torch.Generator().manual_seed(0)
     return TensorDict(
@@ -77,17 +73,7 @@ def _batch(b: int, device="cpu") -> TensorDict:
 
 
 def _update_fn(agent, td):
-    def step():
-        out = agent.loss_module(td)
-        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-        for opt in agent.optimizers:
-            opt.zero_grad(set_to_none=True)
-        loss.backward()
-        for opt in agent.optimizers:
-            opt.step()
-        for upd in agent.target_updaters:
-            upd.step()
-    return step
+    return lambda: update(agent, td)
 
 
 def _cfg(module, profiles, algo, profile, **model):
@@ -132,8 +118,8 @@ def run(quick: bool = False) -> list[dict]:
     preps = [_prepare(name, cfg) for name, cfg in jobs]
     peaks = {"fp32": [], "bf16": []}
     for _ in range(rounds):
-        peaks["fp32"].append(gemm_peak_gflops(torch.float32, reps=1))
-        peaks["bf16"].append(gemm_peak_gflops(torch.bfloat16, reps=1))
+        peaks["fp32"].append(gemm_peak_gflops(dtype=torch.float32, reps=1))
+        peaks["bf16"].append(gemm_peak_gflops(dtype=torch.bfloat16, reps=1))
         for p in preps:
             t0 = time.perf_counter()
             p["step"]()

@@ -87,6 +87,7 @@ def gcbc_updates(quick: bool) -> list[dict]:
     import algos
     from bench import config
     from bench.replay import GoalConditionedSampler
+    from bench.train import update
 
     rows = []
     module, _ = algos.get("gcbc")
@@ -97,13 +98,7 @@ def gcbc_updates(quick: bool) -> list[dict]:
         sampler = GoalConditionedSampler(data, cfg["sampler"]["goals"], cfg["train"]["batch_size"], seed=0)
         batch = sampler.sample()
 
-        def update():
-            loss = agent.loss_module(batch)["loss_bc"]
-            agent.optimizers[0].zero_grad()
-            loss.backward()
-            agent.optimizers[0].step()
-
-        ms = median_ms(update, reps=20, warmup=3)
+        ms = median_ms(lambda: update(agent, batch), reps=20, warmup=3)
         hidden, b = cfg["model"]["hidden"], cfg["train"]["batch_size"]
         sizes = [8, *hidden, 2]
         flops = 6 * b * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))  # fwd 2·MAC, bwd 4·MAC

@@ -12,13 +12,12 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import statistics
-import time
 
 import torch
 from tensordict import TensorDict
 
 from algos import qrl
+from bench.perf.common import gemm_peak_gflops, median_ms
 
 # official quasimetric-rl @ 0a611a4 step times on this machine (measurements.md; 2 threads, quiet machine)
 OFFICIAL_MS = {"paper_b4096": 14_000.0, "paper_b256": 815.0, "reduced_b256": 120.0, "iqe_4096x2048": 728.0}
@@ -126,31 +125,6 @@ def update_flops(m: dict, batch: int, obs_dim: int = 4, act_dim: int = 2) -> flo
 # timing
 # --------------------------------------------------------------------------------------------------------------------
 
-def _sync(device) -> None:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize()
-
-
-def _median_ms(fn, reps: int, warmup: int, device) -> float:
-    for _ in range(warmup):
-        fn()
-    _sync(device)
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
-
-
-def gemm_peak_gflops(device, reps: int = 3, n: int = 4096, dtype=torch.float32) -> float:
-    a = torch.randn(n, n, device=device, dtype=dtype)
-    b = torch.randn(n, n, device=device, dtype=dtype)
-    ms = _median_ms(lambda: a @ b, reps, 1, device)
-    return 2 * n**3 / (ms * 1e-3) / 1e9
-
-
 def _config(widths: int, latent: int, comps: int, dims: int, actor: list[int], batch: int, bf16: bool) -> dict:
     cfg = copy.deepcopy(qrl.PROFILES["paper"])
     cfg["algo"] = "qrl"
@@ -188,7 +162,7 @@ def time_update(cfg: dict, device, reps: int, warmup: int, official_structure: b
         for opt in agent.optimizers:
             opt.step()
 
-    return _median_ms(step, reps, warmup, device)
+    return median_ms(step, reps=reps, warmup=warmup, device=device)
 
 
 def time_iqe(device, reps: int, batch: int = 4096, comps: int = 64, dims: int = 32) -> list[dict]:
@@ -208,7 +182,7 @@ def time_iqe(device, reps: int, batch: int = 4096, comps: int = 64, dims: int = 
     rows = []
     times = {}
     for name, fn in impls.items():
-        times[name] = _median_ms(lambda: fn().sum().backward(), reps, 1, device)
+        times[name] = median_ms(lambda: fn().sum().backward(), reps=reps, warmup=1, device=device)
     for name in impls:
         err = max((a - b).abs().max().item() for a, b in zip(outs[name], ref))
         rows.append({"name": f"IQE fwd+bwd: {name}", "config": f"inputs ({batch}, {comps * dims}), {comps}x{dims}",
