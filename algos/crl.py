@@ -20,7 +20,7 @@ Actor (tanh-Gaussian π(a | s, g_sel), critic parameters detached)::
     L_π = mean_i [ (1 − bc) · (α · log π(ã_i | s_i, g_i) − min_k f_k(s_i, ã_i, g_i)) + bc · (− log π(a_i | s_i, g_i)) ]
 with the batch's own future goals, bc = 0.05 and α = 0 (state inputs). Deterministic evaluation: tanh(loc).
 
-The twin critics are one ``algos.msg.EnsembleMLP`` each for φ and ψ (stacked weights, K = 2).
+The twin critics are one ``algos.nets.EnsembleMLP`` each for φ and ψ (stacked weights, K = 2).
 
 Deviations from the paper / official code, each a config value:
 
@@ -31,7 +31,7 @@ Deviations from the paper / official code, each a config value:
 | ``model.hidden`` quick | (256, 256) | (1024, 1024) | CPU budget: paper widths at batch 1024 are ~0.4 s/step on one thread |
 | ``train.batch_size`` quick | 256 | 1024 | CPU budget (note: B also sets the number of negatives, B − 1) |
 | ``model.goal_dims`` | [0, 1] (xy) | not stated for maze2d (AntMaze uses the xy goal indices) | eval goals are [gx, gy, 0, 0]; set ``null`` for the full state |
-| distribution | ``algos.msg.TanhGaussian`` in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian (acme, min scale 1e-3) | torchrl 0.15 ``TanhNormal`` host-syncs on every construction; scale = biased softplus + 1e-4 |
+| distribution | ``algos.nets.TanhGaussian`` in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian (acme, min scale 1e-3) | torchrl 0.15 ``TanhNormal`` host-syncs on every construction; scale = biased softplus + 1e-4 |
 | weights init | ``nn.Linear`` default (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default |
 """
 from __future__ import annotations
@@ -43,7 +43,7 @@ from tensordict.nn import TensorDictParams
 from torch import nn
 from torchrl.objectives import LossModule
 
-from algos.msg import ActorNet, EnsembleMLP, TanhGaussian, _autocast, _goal_index, make_actor, resolve_impl
+from algos.nets import ActorNet, EnsembleMLP, TanhGaussian, _autocast, _goal_index, make_actor, resolve_impl
 from bench.agent import Agent
 
 
