@@ -1,7 +1,9 @@
 """gcrl-bench: everything shared by the methods (datasets, replay, envs, evaluation, training, runner, reports)."""
 import logging as _logging
+import os as _os
 import warnings as _warnings
 
+_os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")  # torchrl reads it at import: no INFO line per storage
 _logging.getLogger("torchrl").setLevel(_logging.WARNING)
 _warnings.filterwarnings("ignore", message=".*wasn't part of the annotations.*")
 _warnings.filterwarnings("ignore", message=".*author_email.*")
