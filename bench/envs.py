@@ -22,15 +22,18 @@ from bench.mazes import SUCCESS_RADIUS, get_maze
 class Task:
     goal_cell: tuple[int, int]
     reset_cell: tuple[int, int] | None = None  # None: the env draws a random start away from the goal
-    goal_noise: float | None = None  # None: the env's own ±0.25 noise; else uniform ±goal_noise around the centre
+    goal_xy: tuple[float, float] | None = None  # None: the goal cell's centre with the env's own ±0.25 noise
 
 
 _POOL: dict[str, list] = {}  # idle sub-envs per maze: building one compiles its MuJoCo model (~70 ms)
 
 
 def _acquire(maze: str, count: int) -> list:
+    """``count`` sub-envs of ``maze``; idle ones of other mazes are dropped (each holds ~12 MB of MuJoCo memory)."""
     from bench.datasets import make_env
 
+    for other in [m for m in _POOL if m != maze]:
+        del _POOL[other]
     idle = _POOL.setdefault(maze, [])
     taken = [idle.pop() for _ in range(min(count, len(idle)))]
     taken += [make_env(maze, continuing_task=True, reset_target=False).unwrapped for _ in range(count - len(taken))]
@@ -50,7 +53,6 @@ class PointMazeBatchEnv(EnvBase):
         self._envs = _acquire(maze, num_envs)
         self._seed = seed
         self._seeded = False
-        self._task_rng = np.random.default_rng(seed)
         self._tasks: list[Task] | None = None
         self._steps = 0
         self._goals = np.zeros((num_envs, 2))
@@ -89,9 +91,8 @@ class PointMazeBatchEnv(EnvBase):
             options = {"goal_cell": np.array(task.goal_cell), "reset_cell": None if task.reset_cell is None
                        else np.array(task.reset_cell)}
             obs, _ = env.reset(seed=None if self._seeded else self._seed + index, options=options)
-            if task.goal_noise is not None:
-                centre = self.maze.cell_to_xy(task.goal_cell)
-                env.goal = centre + self._task_rng.uniform(-task.goal_noise, task.goal_noise, size=2)
+            if task.goal_xy is not None:
+                env.goal = np.array(task.goal_xy, dtype=np.float64)
                 env.update_target_site_pos()
             self._goals[index] = env.goal
             self._obs[index] = obs["observation"]
@@ -128,5 +129,4 @@ class PointMazeBatchEnv(EnvBase):
     def _set_seed(self, seed):
         self._seed = int(seed)
         self._seeded = False
-        self._task_rng = np.random.default_rng(seed)
         return seed

@@ -23,7 +23,7 @@ from bench.mazes import WaypointController, get_maze
 
 PROTOCOLS = ("single_goal", "multi_goal", "ogbench_tasks")
 REFERENCE_SEED = 123  # Minari's first reset seed for reference scores
-MAX_BATCH = 500
+MAX_BATCH = 200  # episodes stepped together; each sub-env holds ~12 MB of MuJoCo memory
 
 
 def check_protocol(name: str) -> str:
@@ -72,13 +72,16 @@ def random_policy(seed: int = 0) -> TensorDictModule:
     return as_policy(RandomController(seed))
 
 
-def _tasks(maze_name: str, protocol: str, episodes: int, rng: np.random.Generator) -> list[Task]:
+def _tasks(maze_name: str, protocol: str, episodes: int, seed: int) -> list[Task]:
+    """Every episode's task, drawn up front from ``seed`` (so batching never changes which tasks are run)."""
     maze = get_maze(maze_name)
     if protocol == "single_goal":
         return [Task(maze.eval_goal_cell) for _ in range(episodes)]
     if protocol == "multi_goal":
         cells = maze.open_cells
-        return [Task(cells[i], goal_noise=0.1) for i in rng.integers(len(cells), size=episodes)]
+        chosen = [cells[i] for i in np.random.default_rng(seed).integers(len(cells), size=episodes)]
+        noise = np.random.default_rng(seed)  # ±0.1 goal noise (Diffuser's multi2d)
+        return [Task(c, goal_xy=tuple(maze.cell_to_xy(c) + noise.uniform(-0.1, 0.1, size=2))) for c in chosen]
     if not maze.ogbench_tasks:
         raise ValueError(f"maze {maze_name!r} has no OGBench tasks (only medium and large do)")
     per_task = math.ceil(episodes / len(maze.ogbench_tasks))
@@ -116,8 +119,7 @@ def evaluate(policy, maze: str, protocol: str, episodes: int, seed: int = 0, loc
     """One protocol's metrics (keys as in docs/interfaces.md)."""
     check_protocol(protocol)
     spec = get_maze(maze)
-    rng = np.random.default_rng(seed)
-    tasks = _tasks(maze, protocol, episodes, rng)
+    tasks = _tasks(maze, protocol, episodes, seed)
     result = run_episodes(policy, maze, tasks, seed=seed, device=device)
     if protocol == "ogbench_tasks":
         per_task = result["successes"].reshape(len(spec.ogbench_tasks), -1).mean(-1) * 100
@@ -136,7 +138,7 @@ def evaluate(policy, maze: str, protocol: str, episodes: int, seed: int = 0, loc
 
 def local_reference_scores(maze: str, episodes: int = 100) -> dict[str, float]:
     """Minari's recipe: mean single-goal return of a random policy and of the noise-free controller."""
-    tasks = _tasks(maze, "single_goal", episodes, np.random.default_rng(REFERENCE_SEED))
+    tasks = _tasks(maze, "single_goal", episodes, REFERENCE_SEED)
     random_returns = run_episodes(random_policy(REFERENCE_SEED), maze, tasks, seed=REFERENCE_SEED)["returns"]
     expert_returns = run_episodes(expert_policy(maze), maze, tasks, seed=REFERENCE_SEED)["returns"]
     return {"random": float(random_returns.mean()), "expert": float(expert_returns.mean())}

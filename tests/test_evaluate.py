@@ -30,14 +30,16 @@ def test_protocol_anchors(maze, protocol):
 def test_env_specs_and_tasks():
     env = PointMazeBatchEnv("medium", 3, seed=1)
     maze = get_maze("medium")
-    env.set_tasks([Task((6, 6)), Task((1, 1), reset_cell=(6, 1)), Task((2, 5), goal_noise=0.1)])
+    tasks = [Task((6, 6)), Task((1, 1), reset_cell=(6, 1)), Task((2, 5), goal_xy=(1.55, 1.45))]
+    env.set_tasks(tasks)
     check_env_specs(env)
-    env.set_tasks([Task((6, 6)), Task((1, 1), reset_cell=(6, 1)), Task((2, 5), goal_noise=0.1)])
+    env.set_tasks(tasks)
     td = env.reset()
     goal = td["goal"].numpy()
     assert np.all(goal[:, 2:] == 0)
     assert maze.xy_to_cell(goal[0, :2]) == (6, 6)
-    assert np.abs(goal[2, :2] - maze.cell_to_xy((2, 5))).max() <= 0.1 + 1e-6
+    np.testing.assert_allclose(goal[2, :2], [1.55, 1.45], atol=1e-6)
+    assert np.abs(goal[0, :2] - maze.cell_to_xy((6, 6))).max() <= 0.25 + 1e-6  # the env's own goal noise
     assert maze.xy_to_cell(td["observation"][1, :2].numpy()) == (6, 1)
     rollout = env.rollout(5, break_when_any_done=False)
     assert rollout.shape == (3, 5)
@@ -49,12 +51,15 @@ def test_normalized_score_formula():
     np.testing.assert_allclose(evaluate.normalize(returns, 23.85, 161.86), [0.0, 100.0, 50.0])
 
 
-def test_metrics_are_reproducible_and_batched_equals_chunked(monkeypatch):
-    first = evaluate.evaluate(evaluate.random_policy(3), "umaze", "multi_goal", 12, seed=5)
-    monkeypatch.setattr(evaluate, "MAX_BATCH", 5)  # same tasks run in chunks of 5
-    second = evaluate.evaluate(evaluate.random_policy(3), "umaze", "multi_goal", 12, seed=5)
+@pytest.mark.parametrize("protocol", ["single_goal", "multi_goal"])
+def test_chunked_batches_run_the_same_episodes(monkeypatch, protocol):
+    policy = evaluate.as_policy(_Towards())  # deterministic, so equal tasks give equal returns
+    first = evaluate.evaluate(policy, "medium", protocol, 12, seed=5)
+    monkeypatch.setattr(evaluate, "MAX_BATCH", 5)  # the same 12 episodes, stepped 5 at a time
+    second = evaluate.evaluate(policy, "medium", protocol, 12, seed=5)
     assert first["episodes"] == second["episodes"] == 12
-    assert len(first["episode_returns"]) == 12
+    assert first["episode_returns"] == second["episode_returns"]
+    assert len(set(first["episode_returns"])) > 1  # the episodes really differ from one another
 
 
 def test_unknown_protocol_is_rejected():
