@@ -14,6 +14,8 @@ let the back-end schedule).
 """
 from __future__ import annotations
 
+import abc
+
 import concurrent.futures as cf
 import multiprocessing as mp
 import os
@@ -43,25 +45,27 @@ def thread_env(threads: int) -> dict[str, str]:
     return {k: t for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")}
 
 
-class Executor:
+class Executor(abc.ABC):
     """Submit job specs, wait for finished handles, read results, cancel, close."""
 
     name = "base"
     max_in_flight: int | None = None
 
-    def submit(self, fn: Callable, specs: Sequence[Any]) -> list:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def submit(self, fn: Callable, specs: Sequence[Any]) -> list:
+        """One handle per spec."""
 
-    def wait(self, handles: Sequence, timeout: float) -> list:  # pragma: no cover - interface
+    @abc.abstractmethod
+    def wait(self, handles: Sequence, timeout: float) -> list:
         """The handles among ``handles`` that have finished (waits up to ``timeout`` s for at least one)."""
-        raise NotImplementedError
 
-    def result(self, handle) -> Any:  # pragma: no cover - interface
+    @abc.abstractmethod
+    def result(self, handle) -> Any:
         """The job's return value; raises if the job (or its process) failed."""
-        raise NotImplementedError
 
-    def cancel(self, handles: Sequence) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def cancel(self, handles: Sequence) -> None:
+        """Stop the given jobs (those still running)."""
 
     def close(self, cancel: bool = False) -> None:
         pass
