@@ -1,0 +1,365 @@
+"""One run of the VIP few-shot offline RL table (Fetch, simulation): representation → policy → evaluation.
+
+``resolve(method, task, profile, seed, overrides) -> cfg`` and ``run(cfg, record_path) -> record``:
+
+1. **Representation** (``repr.kind`` / ``repr.source`` from the method): VIP (:class:`algos.vip.VIPLoss`) or R3M
+   without language (:class:`algos.r3m.R3MLoss`) on the action-free corpus (:mod:`bench.vip_data`), VIP on the
+   task's demo videos only (In-Domain), or none (Scratch-BC). The encoder is cached under
+   ``<cache dir>/<kind>-<source>-<key>.pt`` with key = sha256(data set checksums, repr config, seed), so the four
+   tasks × the policy methods of one seed pre-train each corpus representation once.
+2. **Policy** on the task's demos: a = tanh(MLP(BatchNorm([φ(o), proprio]))), φ frozen, fitted by
+   :class:`algos.vip.RWRLoss` with w = exp(τ·R), R = d(o) − d(o′) under φ and the mean embedding of the successful
+   demos' last frames as the goal; τ = 0.1 (1 for the task with failures) for ``*_rwr``, τ = 0 for ``*_bc``. With φ
+   frozen the embeddings of all demo frames are computed once. Scratch-BC trains a fresh encoder and the MLP end
+   to end (BC, no augmentation).
+3. **Evaluation**: success % over ``eval.rollouts`` episodes of the fixed-goal task env, ``eval.envs`` envs stepped
+   together with one batched policy call per step. Evaluation episode seeds depend on the task only (the same
+   episodes for every method and training seed: paired comparisons).
+
+Record (results/runs/vip_offline_rl/<method>/<task>/<profile>-seed<k>.json by convention)::
+
+    {"schema": 1, "status": "ok" | "failed", "suite": "vip_offline_rl", "method", "task", "profile", "seed",
+     "config": {...}, "config_hash", "data": {name: sha256 of frames},
+     "metrics": {"success": %, "success_se": %, "rollouts": N, "episode_success": [0/1, ...],
+                 "repr": {"cached": bool, "path": ..., "train_s": ...}},
+     "curve": [{"phase": "repr" | "policy", "step": k, "loss_...": ...}], "failure": null | {...},
+     "versions": {...}, "device": "cpu", "threads": 1, "wall_time_s": ...}
+
+CLI: ``python -m bench.vip_train --method vip_rwr --task reach --profile quick --seed 0 --set repr.steps=3000
+--out results/runs/...json``.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import math
+import os
+import time
+import traceback
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from algos import r3m as r3m_mod
+from algos import vip as vip_mod
+from bench import fetch, vip_data
+from bench.config import apply_override
+from bench.datasets import dataset_root
+from bench.records import SCHEMA_VERSION, config_hash, package_versions, write_json_atomic
+
+SUITE = "vip_offline_rl"
+METHODS = {
+    "vip_rwr": {"repr": "vip", "source": "corpus", "policy": "rwr"},
+    "vip_bc": {"repr": "vip", "source": "corpus", "policy": "bc"},
+    "r3m_rwr": {"repr": "r3m", "source": "corpus", "policy": "rwr"},
+    "r3m_bc": {"repr": "r3m", "source": "corpus", "policy": "bc"},
+    "scratch_bc": {"repr": "none", "source": "none", "policy": "bc"},
+    "indomain_vip_rwr": {"repr": "vip", "source": "demos", "policy": "rwr"},
+    "indomain_vip_bc": {"repr": "vip", "source": "demos", "policy": "bc"},
+}
+# Method names as the seed's table writes them (bench/data/seed_vip_offline_rl.csv: method, pretraining).
+TABLE_NAMES = {
+    "vip_rwr": ("VIP-RWR", "pre-trained"), "vip_bc": ("VIP-BC", "pre-trained"),
+    "r3m_rwr": ("R3M-RWR", "pre-trained"), "r3m_bc": ("R3M-BC", "pre-trained"),
+    "scratch_bc": ("Scratch-BC", "none"),
+    "indomain_vip_rwr": ("VIP-RWR", "in-domain"), "indomain_vip_bc": ("VIP-BC", "in-domain"),
+}
+EVAL_ROLLOUTS = {"paper": 100, "quick": 50, "smoke": 2}
+
+
+def check_method(method: str) -> str:
+    if method not in METHODS:
+        raise ValueError(f"unknown VIP-table method {method!r}; valid: {', '.join(METHODS)}")
+    return method
+
+
+def resolve(method: str, task: str, profile: str, seed: int = 0, overrides: Iterable[str] = ()) -> dict:
+    """The full config of one run (profiles of algos.vip / algos.r3m, then dotted ``overrides``)."""
+    spec = METHODS[check_method(method)]
+    vip_data.check_task(task)
+    vip_data.check_profile(profile)
+    repr_profiles = r3m_mod.PROFILES if spec["repr"] == "r3m" else vip_mod.PROFILES
+    base = repr_profiles[profile]
+    repr_cfg = {"kind": spec["repr"], "source": spec["source"], **copy.deepcopy(base["repr"])}
+    policy = {k: v for k, v in base["policy"].items() if k != "tau_with_failures"}
+    policy["log_every"] = max(int(policy["steps"]) // 20, 1)
+    if spec["policy"] == "bc":
+        policy["tau"] = 0.0
+    else:
+        policy["tau"] = float(base["policy"]["tau_with_failures"] if task == vip_data.FAILURE_TASK
+                              else base["policy"]["tau"])
+    cfg = {
+        "schema": SCHEMA_VERSION, "suite": SUITE, "method": method, "task": task, "profile": profile,
+        "seed": int(seed), "device": "cpu", "threads": 1,
+        "data": {"profile": profile, "seed": 0, "root": None},
+        "repr": repr_cfg,
+        "policy": policy,
+        "eval": {"rollouts": EVAL_ROLLOUTS[profile], "envs": 10},
+        "cache": {"dir": None},
+    }
+    for assignment in overrides:
+        apply_override(cfg, assignment)
+    check_method(cfg["method"])
+    vip_data.check_task(cfg["task"])
+    return cfg
+
+
+# ------------------------------------------------------------------------------------------------- pieces
+class Precomputed(nn.Module):
+    """Identity "encoder" over precomputed embeddings (so the policy head trains without re-encoding)."""
+
+    def __init__(self, embed_dim: int):
+        super().__init__()
+        self.embed_dim = embed_dim
+
+    def forward(self, z):
+        return z
+
+
+def _seed_all(seed: int) -> torch.Generator:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    return torch.Generator().manual_seed(seed)
+
+
+def _cache_dir(cfg) -> Path:
+    return Path(cfg["cache"]["dir"]) if cfg["cache"]["dir"] else dataset_root(cfg["data"]["root"]) / "vip" / "encoders"
+
+
+def _repr_videos(cfg):
+    """(videos [V, T, 3, H, W] uint8, lengths [V], {name: frames sha256}) the representation trains on."""
+    d = cfg["data"]
+    if cfg["repr"]["source"] == "corpus":
+        data, manifest = vip_data.load_corpus(d["profile"], d["seed"], d["root"])
+    else:
+        data, manifest = vip_data.load_demos(cfg["task"], d["profile"], d["seed"], d["root"])
+    return data["frames"], data["length"], {manifest["name"]: manifest["sha256"]["frames"]}
+
+
+def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
+    """The (cached) pre-trained encoder for ``cfg``: ``(encoder, info, curve)``."""
+    r = cfg["repr"]
+    encoder = vip_mod.ConvEncoder(int(r["embed_dim"]), fetch.FRAME_SIZE)
+    videos, lengths, sources = _repr_videos(cfg)
+    body = {k: v for k, v in r.items() if k != "log_every"}
+    key = hashlib.sha256(json.dumps({"sources": sources, "repr": body, "seed": cfg["seed"],
+                                     "version": 1}, sort_keys=True).encode()).hexdigest()[:16]
+    where = cfg["task"] if r["source"] == "demos" else "corpus"
+    path = _cache_dir(cfg) / f"{r['kind']}-{where}-{key}.pt"
+    if path.exists():
+        state = torch.load(path, weights_only=False)
+        encoder.load_state_dict(state["encoder"])
+        return encoder, {"cached": True, "path": str(path), "train_s": state["train_s"], "sources": sources}, \
+            state["curve"]
+    generator = _seed_all(int(cfg["seed"]) * 1000 + 1)
+    common = {"num_negatives": int(r["num_negatives"]), "l1_weight": float(r["l1_weight"]),
+              "l2_weight": float(r["l2_weight"]), "crop_scale": r["crop_scale"], "generator": generator}
+    if r["kind"] == "vip":
+        loss = vip_mod.VIPLoss(encoder, gamma=float(r["gamma"]), **common)
+        sample = vip_mod.sample_vip_batch
+    else:
+        loss = r3m_mod.R3MLoss(encoder, **common)
+        sample = r3m_mod.sample_r3m_batch
+    optim = torch.optim.Adam(encoder.parameters(), lr=float(r["lr"]))
+    steps, B, log_every = int(r["steps"]), int(r["batch_size"]), max(int(r["log_every"]), 1)
+    curve, sums, started = [], {}, time.perf_counter()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(TextColumn(f"[bold]{r['kind']} on {where}[/]"), BarColumn(), MofNCompleteColumn(),
+                  TimeRemainingColumn(), disable=quiet) as progress:
+        bar = progress.add_task("repr", total=steps)
+        for step in range(steps):
+            batch = sample(videos, lengths, B, generator)
+            out = loss(TensorDict(batch, batch_size=[B]))
+            total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
+            if not torch.isfinite(total):
+                raise FloatingPointError(f"representation loss is {float(total)} at step {step}")
+            optim.zero_grad(set_to_none=True)
+            total.backward()
+            optim.step()
+            for k in out.keys():
+                sums[k] = sums.get(k, 0.0) + float(out[k].detach())
+            if (step + 1) % log_every == 0 or step + 1 == steps:
+                n = (step % log_every) + 1
+                curve.append({"phase": "repr", "step": step + 1, **{k: v / n for k, v in sums.items()}})
+                sums = {}
+                progress.update(bar, completed=step + 1)
+    train_s = time.perf_counter() - started
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save({"encoder": encoder.state_dict(), "curve": curve, "train_s": train_s, "repr": body,
+                "sources": sources, "seed": cfg["seed"]}, tmp)
+    os.replace(tmp, path)
+    return encoder, {"cached": False, "path": str(path), "train_s": train_s, "sources": sources}, curve
+
+
+@torch.no_grad()
+def embed(encoder: nn.Module, frames: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+    encoder.eval()
+    flat = frames.reshape(-1, *frames.shape[-3:])
+    out = torch.cat([encoder(flat[i:i + chunk]) for i in range(0, len(flat), chunk)])
+    return out.reshape(*frames.shape[:-3], out.shape[-1])
+
+
+def train_policy(cfg, demos: TensorDict, encoder: nn.Module | None, generator: torch.Generator):
+    """Fit the policy on the demos; returns ``(policy net for pixels, curve, info)``."""
+    p = cfg["policy"]
+    N, T1 = demos["frames"].shape[:2]
+    T = T1 - 1
+    proprio = demos["proprio"][:, :T].reshape(N * T, -1)
+    action = demos["action"].reshape(N * T, -1)
+    info = {}
+    if encoder is not None:  # frozen representation: embeddings once
+        z = embed(encoder, demos["frames"])  # [N, T+1, D]
+        success = demos["kind"] == vip_data.DEMO_KINDS.index("success")
+        goal = z[success, -1].mean(0)
+        d = torch.linalg.norm(z - goal, dim=-1)  # [N, T+1]
+        reward = (d[:, :-1] - d[:, 1:]).reshape(N * T)
+        inputs = z[:, :T].reshape(N * T, -1)
+        info["reward_mean_success"] = float((d[success, 0] - d[success, -1]).mean())
+        if (~success).any():
+            info["reward_mean_failure"] = float((d[~success, 0] - d[~success, -1]).mean())
+        net = vip_mod.VisuomotorPolicy(Precomputed(encoder.embed_dim), fetch.PROPRIO_DIM, fetch.ACTION_DIM,
+                                       list(p["hidden"]), freeze_encoder=True)
+    else:  # Scratch-BC: encoder trained with the policy
+        inputs = demos["frames"][:, :T].reshape(N * T, *demos["frames"].shape[-3:])
+        reward = torch.zeros(N * T)
+        net = vip_mod.VisuomotorPolicy(vip_mod.ConvEncoder(int(cfg["repr"]["embed_dim"]), fetch.FRAME_SIZE),
+                                       fetch.PROPRIO_DIM, fetch.ACTION_DIM, list(p["hidden"]), freeze_encoder=False)
+    from tensordict.nn import TensorDictModule
+
+    loss = vip_mod.RWRLoss(TensorDictModule(net, in_keys=["pixels", "proprio"], out_keys=["action"]),
+                           tau=float(p["tau"]))
+    optim = torch.optim.Adam([q for q in net.parameters() if q.requires_grad], lr=float(p["lr"]))
+    steps, B, log_every = int(p["steps"]), int(p["batch_size"]), max(int(p["log_every"]), 1)
+    curve, sums = [], {}
+    net.train()
+    for step in range(steps):
+        idx = torch.randint(N * T, (B,), generator=generator)
+        out = loss(TensorDict({"pixels": inputs[idx], "proprio": proprio[idx], "action": action[idx],
+                               "reward": reward[idx]}, batch_size=[B]))
+        if not torch.isfinite(out["loss_rwr"]):
+            raise FloatingPointError(f"policy loss is {float(out['loss_rwr'])} at step {step}")
+        optim.zero_grad(set_to_none=True)
+        out["loss_rwr"].backward()
+        optim.step()
+        for k in out.keys():
+            sums[k] = sums.get(k, 0.0) + float(out[k].detach())
+        if (step + 1) % log_every == 0 or step + 1 == steps:
+            n = (step % log_every) + 1
+            curve.append({"phase": "policy", "step": step + 1, **{k: v / n for k, v in sums.items()}})
+            sums = {}
+    if encoder is not None:
+        net.encoder = encoder  # same head, now reading pixels through the frozen encoder
+    net.eval()
+    return net, curve, info
+
+
+def eval_seeds(task: str, n: int) -> list[int]:
+    return [vip_data.EVAL_SEED_OFFSET + vip_data.TASK_NAMES.index(task) * vip_data.TASK_STRIDE + i
+            for i in range(n)]
+
+
+@torch.no_grad()
+def evaluate(net: nn.Module, task: str, rollouts: int, n_envs: int = 10) -> list[int]:
+    """Success (0/1) of each evaluation episode; ``n_envs`` fixed-goal envs stepped in lockstep, one policy call."""
+    seeds = eval_seeds(task, rollouts)
+    n_envs = max(1, min(n_envs, rollouts))
+    envs = [vip_data.make_task_env(task, render=True) for _ in range(n_envs)]
+    results = []
+    net.eval()
+    try:
+        for start in range(0, rollouts, n_envs):
+            wave = seeds[start:start + n_envs]
+            active = envs[:len(wave)]
+            obs = [env.reset(seed=s)[0] for env, s in zip(active, wave)]
+            success = [False] * len(wave)
+            for _ in range(fetch.HORIZON):
+                pixels = torch.from_numpy(np.stack([env.render() for env in active])).permute(0, 3, 1, 2)
+                proprio = torch.from_numpy(np.stack([fetch.proprioception(task, o["observation"]) for o in obs]))
+                actions = net(pixels.contiguous(), proprio.float()).numpy()
+                for j, env in enumerate(active):
+                    obs[j], _, _, _, info = env.step(np.clip(actions[j], -1, 1).astype(np.float32))
+                    success[j] = bool(info["is_success"])
+            results += [int(s) for s in success]
+    finally:
+        for env in envs:
+            env.close()
+    return results
+
+
+# ------------------------------------------------------------------------------------------------- run
+def run(cfg: dict, record_path, quiet: bool = True) -> dict:
+    """Pre-train (or load) the representation, fit the policy, evaluate; write the record atomically; return it."""
+    torch.set_num_threads(int(cfg["threads"]))
+    started = time.perf_counter()
+    record_path = Path(record_path)
+    record = {"schema": SCHEMA_VERSION, "status": "running", "suite": SUITE, "method": cfg["method"],
+              "task": cfg["task"], "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg,
+              "config_hash": config_hash(cfg), "data": {}, "metrics": {}, "curve": [], "failure": None,
+              "versions": package_versions(), "device": "cpu", "threads": int(cfg["threads"])}
+    phase = "data"
+    try:
+        d = cfg["data"]
+        demos, demo_manifest = vip_data.load_demos(cfg["task"], d["profile"], d["seed"], d["root"])
+        record["data"][demo_manifest["name"]] = demo_manifest["sha256"]["frames"]
+        encoder, repr_info = None, {"cached": None, "path": None, "train_s": 0.0}  # Scratch-BC: none
+        if cfg["repr"]["kind"] != "none":
+            phase = "repr"
+            encoder, repr_info, repr_curve = pretrain(cfg, quiet)
+            record["data"].update(repr_info.pop("sources"))
+            record["curve"] += repr_curve
+        phase = "policy"
+        generator = _seed_all(int(cfg["seed"]) * 1000 + 2)
+        net, policy_curve, policy_info = train_policy(cfg, demos, encoder, generator)
+        record["curve"] += policy_curve
+        phase = "eval"
+        eval_started = time.perf_counter()
+        episodes = evaluate(net, cfg["task"], int(cfg["eval"]["rollouts"]), int(cfg["eval"]["envs"]))
+        n = len(episodes)
+        p = sum(episodes) / n
+        record["metrics"] = {"success": 100.0 * p, "success_se": 100.0 * math.sqrt(p * (1 - p) / n),
+                             "rollouts": n, "episode_success": episodes, "repr": repr_info,
+                             "policy": policy_info, "eval_s": time.perf_counter() - eval_started}
+        record["status"] = "ok"
+    except Exception as error:  # noqa: BLE001 - every failure becomes a failed record, then re-raised
+        record["status"] = "failed"
+        record["failure"] = {"phase": phase, "reason": f"{type(error).__name__}: {error}",
+                             "traceback": traceback.format_exc()[-4000:]}
+        record["wall_time_s"] = time.perf_counter() - started
+        target = record_path
+        if record_path.exists():
+            target = record_path.with_name(record_path.stem + ".failed.json")  # never replace a record
+        write_json_atomic(target, record)
+        raise
+    record["wall_time_s"] = time.perf_counter() - started
+    write_json_atomic(record_path, record)
+    return record
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m bench.vip_train", description="one VIP-table run")
+    parser.add_argument("--method", required=True)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--profile", default="quick")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], dest="overrides")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    cfg = resolve(args.method, args.task, args.profile, args.seed, args.overrides)
+    out = args.out or f"results/runs/{SUITE}/{cfg['method']}/{cfg['task']}/{cfg['profile']}-seed{cfg['seed']}.json"
+    record = run(cfg, out, quiet=False)
+    m = record["metrics"]
+    print(f"{cfg['method']} {cfg['task']} s{cfg['seed']}: success {m['success']:.1f}% ± {m['success_se']:.1f} "
+          f"over {m['rollouts']} rollouts; {record['wall_time_s']:.0f} s (repr cached: {m['repr']['cached']}) "
+          f"→ {out}")
+
+
+if __name__ == "__main__":
+    main()
