@@ -17,6 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TanhNormal
 
 from algos import qrl
+from bench.train import update
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -152,13 +153,8 @@ def _batch(b: int = 64, seed: int = 0, same_next: bool = False) -> TensorDict:
 
 
 def _step(agent, batch) -> TensorDict:
-    for opt in agent.optimizers:
-        opt.zero_grad(set_to_none=True)
-    out = agent.loss_module(batch)
-    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
-    for opt in agent.optimizers:
-        opt.step()
-    return out
+    """One update exactly as the training loop does it."""
+    return update(agent, batch)[0]
 
 
 def test_lambda_rises_while_violated_and_falls_when_slack():

@@ -18,6 +18,7 @@ from tensordict import TensorDict
 
 from algos import qrl
 from bench.perf.common import gemm_peak_gflops, median_ms
+from bench.train import update
 
 # official quasimetric-rl @ 0a611a4 step times on this machine (measurements.md; 2 threads, quiet machine)
 OFFICIAL_MS = {"paper_b4096": 14_000.0, "paper_b256": 815.0, "reduced_b256": 120.0, "iqe_4096x2048": 728.0}
@@ -154,15 +155,7 @@ def time_update(cfg: dict, device, reps: int, warmup: int, official_structure: b
         agent.loss_module = OfficialStructureLoss(list(ours.critics), ours.actor, cfg["loss"], bf16=ours.bf16)
     batch = _random_batch(cfg["train"]["batch_size"], device)
 
-    def step():
-        for opt in agent.optimizers:
-            opt.zero_grad(set_to_none=True)
-        out = agent.loss_module(batch)
-        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
-        for opt in agent.optimizers:
-            opt.step()
-
-    return median_ms(step, reps=reps, warmup=warmup, device=device)
+    return median_ms(lambda: update(agent, batch), reps=reps, warmup=warmup, device=device)
 
 
 def time_iqe(device, reps: int, batch: int = 4096, comps: int = 64, dims: int = 32) -> list[dict]:
