@@ -12,8 +12,9 @@ JOBS ?=
 METHODS ?=
 EXTRA ?=
 TEST_WORKERS ?= 2
+REPORT_SUITES ?= qrl_maze2d vip_offline_rl
 
-.PHONY: venv data bench report perf test test-slow clean-results
+.PHONY: venv data bench bench-vip report perf test test-slow clean-results
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,8 +32,16 @@ bench: data
 	$(BIN)/python -m bench sweep --suite $(SUITE) --profile $(PROFILE) --seeds $(SEEDS) \
 		$(if $(JOBS),--jobs $(JOBS)) $(if $(METHODS),--methods $(METHODS)) $(EXTRA)
 
+# The VIP table (Fetch, simulation): the runner builds its demo sets and corpus itself before the first run.
+# SEEDS defaults to 1 here for now: one quick seed of the 28 runs is ~30-40 min of one thread, and this machine's
+# two cores are shared with the maze sweeps; `make bench-vip SEEDS=3` (or `--seeds 1-2` in EXTRA) adds seeds.
+bench-vip: SEEDS = 1
+bench-vip: venv
+	$(BIN)/python -m bench sweep --suite vip_offline_rl --profile $(PROFILE) --seeds $(SEEDS) \
+		$(if $(JOBS),--jobs $(JOBS)) $(if $(METHODS),--methods $(METHODS)) $(EXTRA)
+
 report: venv
-	$(BIN)/python -m bench report --suite $(SUITE)
+	for suite in $(REPORT_SUITES); do $(BIN)/python -m bench report --suite $$suite || exit 1; done
 
 perf: venv
 	$(BIN)/python -m bench perf

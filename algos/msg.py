@@ -50,11 +50,13 @@ Deviations from the paper, each a config value:
 | config value | here | paper | why |
 |---|---|---|---|
 | ``train.steps`` (paper) | 1,000,000 | 2.2 M (D4RL AntMaze) | Maze2D datasets are 1M transitions; 1M is the suite's paper-scale budget; set 2_200_000 to match |
-| ``model.num_critics`` quick | **8** | 64 | measured: 64 critics cost 450–1000 ms per update on one thread (≤ 1,300 updates in 10 min, too few to learn); 8 critics: 62 ms per bare update, ~95 ms per loop step on the shared machine → 6,000 updates ≈ 6–10 min. paper profile keeps 64; smoke uses 4 |
-| ``train.steps`` quick / smoke | 6,000 / 20 | 2.2 M | ~10 min on one CPU thread (with sampling and evaluation) / seconds. NOT enough for single-goal MSG to learn (see the report) |
-| ``loss.bc_steps`` quick / smoke | 600 / 5 | 50,000 | warm-up scaled with the budget (10 % of the run; the paper's is 2.3 %) |
+| ``model.num_critics`` quick | **8** | 64 | measured: 64 critics cost 450–1000 ms per update on one thread (≤ 1,300 updates in 10 min, too few to learn); 8 critics at hidden 256×2: 33 ms per bare update (256×3: 61 ms; 64 × 256×3: 461 ms; same run, quiet core). paper profile keeps 64; smoke uses 4 |
+| ``train.steps`` quick / smoke | 15,000 / 20 | 2.2 M | ~10 min on one CPU thread with sampling and evaluation (umaze seed 0: 584 s) / seconds |
+| ``model.critic_hidden`` / ``actor_hidden`` quick | (256, 256) | (256, 256, 256) | CPU budget: half the per-update time of 256×3, so 15k updates fit in the ~10 min a run gets |
+| ``loss.tau`` quick | 0.05 | 0.005 | budget: a sparse single-goal reward must travel the goal's ~100–300-step horizon through the EMA target; each step of that travel waits ≈ 1/τ updates, so τ = 0.005 needs ≳ 60k updates. At 6k updates with τ = 0.005 MSG did not learn (umaze single-goal ≈ untrained); with τ = 0.05 and 15k updates: 99.5 ± 5.0 (200 episodes, 93.5 % success; seed's MSG umaze 101.1) |
+| ``loss.bc_steps`` quick / smoke | 1,500 / 5 | 50,000 | warm-up scaled with the budget (10 % of the run; the paper's is 2.3 %) |
 | ``model.autocast`` | None (fp32) everywhere | fp32 | bf16 autocast is available ("bf16") but measured 4× slower on this CPU |
-| ``loss.alpha_init`` / ``optim.alpha_lr`` | 1.0 / 3e-4 (quick: 3e-3) | not verifiable (acme SAC defaults) | SAC defaults; at 3e-4 log α moves ≤ 3e-4 per step, too slow for a 6k-step run whose Q-scale is ~0.1–1 |
+| ``loss.alpha_init`` / ``optim.alpha_lr`` | 1.0 / 3e-4 (quick: 3e-3) | not verifiable (acme SAC defaults) | SAC defaults; at 3e-4 log α moves ≤ 3e-4 per step, too slow for a 15k-step run whose Q-scale is ~0.1–1 |
 | ``optim.actor_lr`` quick | 3e-4 | 3e-5 | measured: at 3e-5 a 4,000-step run's actor stays at its BC init (umaze single-goal −14.5 vs −4.8 untrained) |
 | ``loss.td_weight`` | "uniform" (w ~ U(0,2)) | U(0,2) | "none" gives w ≡ 1 (the authors report no difference) |
 | member reduction | Σ_k of per-member means | per-member losses | each member gets the gradient of a standalone critic; with Adam a 1/K factor would not matter |
@@ -239,14 +241,14 @@ class MSGLoss(LossModule):
 # Profiles and the factory
 # ----------------------------------------------------------------------------------------------------------------
 def _profile(*, steps, batch, eval_every, log_every, goals, num_critics, hidden, bc_steps, autocast, goal_dims,
-             reward, terminate_at_goal, impl="auto", actor_lr=3e-5, alpha_lr=3e-4):
+             reward, terminate_at_goal, impl="auto", actor_lr=3e-5, alpha_lr=3e-4, tau=0.005):
     return {
         "train": {"steps": steps, "batch_size": batch, "eval_every": eval_every, "log_every": log_every},
         "sampler": {"goals": goals},
         "model": {"num_critics": num_critics, "critic_hidden": list(hidden), "actor_hidden": list(hidden),
                   "goal_dims": goal_dims, "ensemble_impl": impl, "autocast": autocast},
         "optim": {"critic_lr": 3e-4, "actor_lr": actor_lr, "alpha_lr": alpha_lr},
-        "loss": {"gamma": 0.99, "tau": 0.005, "cql_alpha": 0.1, "beta": -8.0, "td_weight": "uniform",
+        "loss": {"gamma": 0.99, "tau": tau, "cql_alpha": 0.1, "beta": -8.0, "td_weight": "uniform",
                  "bc_steps": bc_steps, "target_entropy": None, "alpha_init": 1.0, "reward": reward,
                  "terminate_at_goal": terminate_at_goal},
     }
@@ -259,9 +261,9 @@ PROFILES = {
     "paper": _profile(steps=1_000_000, batch=256, eval_every=50_000, log_every=1000, goals=_SINGLE_GOAL,
                       num_critics=64, hidden=(256, 256, 256), bc_steps=50_000, autocast=None, goal_dims=None,
                       reward="sparse", terminate_at_goal=False),
-    "quick": _profile(steps=6_000, batch=256, eval_every=3_000, log_every=200, goals=_SINGLE_GOAL,
-                      num_critics=8, hidden=(256, 256, 256), bc_steps=600, autocast=None, goal_dims=None,
-                      reward="sparse", terminate_at_goal=False, actor_lr=3e-4, alpha_lr=3e-3),
+    "quick": _profile(steps=15_000, batch=256, eval_every=5_000, log_every=250, goals=_SINGLE_GOAL,
+                      num_critics=8, hidden=(256, 256), bc_steps=1_500, autocast=None, goal_dims=None,
+                      reward="sparse", terminate_at_goal=False, actor_lr=3e-4, alpha_lr=3e-3, tau=0.05),
     "smoke": _profile(steps=20, batch=32, eval_every=10, log_every=5, goals=_SINGLE_GOAL,
                       num_critics=4, hidden=(32, 32), bc_steps=5, autocast=None, goal_dims=None,
                       reward="sparse", terminate_at_goal=False),

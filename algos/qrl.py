@@ -79,11 +79,13 @@ projector, IQE        128×2 → 128 = 8 × 16      1024×2 → 2048 =     CPU b
 actor                 256×3                     1024×4              CPU budget
 λ_raw lr              1e-2 · 200 000 / steps    1e-2                budget-aware dual ascent (below)
                       (= 0.1 at 20k)
-actor lr              3e-5 · 200 000 / steps    3e-5                budget-aware (below)
-                      (= 3e-4 at 20k)
+actor lr              1e-3                      3e-5                the actor has ~10k steps once the critic is
+                                                                    feasible; 3e-5 · 200k/steps (= 3e-4) left it
+                                                                    behind (below)
 critic lr             2e-3                      5e-4                16× smaller networks, 10× fewer steps; the
                                                                     prototype's measured working value
-BC weight             0.05                      0.05                unchanged
+BC weight             0.5                       0.05                the value term alone at 20k steps gave a
+                                                                    policy that fails medium/large (below)
 ====================  ========================  ==================  ================================================
 
 Measured with ``quick`` (umaze, the suite's 1M-step dataset, seed 0, ``bench.train.run``; 500 evaluation episodes
@@ -487,10 +489,10 @@ PROFILES: dict[str, dict] = {
         "model": {"num_critics": 2, "encoder": [128, 128, 128], "latent_dim": 64, "projector": [128, 128],
                   "iqe_components": 8, "iqe_dim_per_component": 16, "dynamics": [128, 128, 128],
                   "actor": [256, 256, 256], "bf16": False, "compile": False},
-        "optim": {"critic_lr": 2e-3, "lambda_lr": 1e-2, "actor_lr": 3e-5, "weight_decay": 0.0,
-                  "budget_reference_steps": _PAPER_STEPS, "budget_scaled": ["lambda_lr", "actor_lr"]},
+        "optim": {"critic_lr": 2e-3, "lambda_lr": 1e-2, "actor_lr": 1e-3, "weight_decay": 0.0,
+                  "budget_reference_steps": _PAPER_STEPS, "budget_scaled": ["lambda_lr"]},
         "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
-                 "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.05, "bc_clip": 0.999},
+                 "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.5, "bc_clip": 0.999},
     },
     "smoke": {
         "train": {"steps": 30, "batch_size": 64, "eval_every": 30, "log_every": 10},

@@ -14,6 +14,18 @@ Per sample: three frames of one video at t0 < t1 < t2; with S(x, y) = −‖φ(x
 (computed with log-softmax; the authors add 1e-8 inside the logs). Encoder and augmentation are VIP's
 (:mod:`algos.vip`), so the two representations differ only by their objective.
 Sampling here: t0 < t1 < t2 three distinct frame indices drawn uniformly from one video.
+
+Deviations from the paper, each a config value where it is one:
+
+No language term ("R3M without language", above), and VIP's small conv encoder on 64-px renders and our simulated
+Fetch corpus instead of ResNet50 on Ego4D, in all profiles. ``quick`` / ``smoke`` shrink widths and step counts as
+:mod:`algos.vip` does:
+
+| value | paper | quick | smoke | why |
+|---|---|---|---|---|
+| repr.steps | 2,000,000 | 4,000 | 200 | CPU: one seed of the VIP suite in ~30–40 min on one thread |
+| repr.embed_dim | 1024 | 128 | 32 | CPU |
+| policy.steps | 20,000 | 5,000 | 100 | CPU |
 """
 from __future__ import annotations
 
@@ -28,8 +40,8 @@ PROFILES = {
     "paper": {"repr": {"steps": 2_000_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 1024, "num_negatives": 3,
                        "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 1000},
               "policy": {**_POLICY, "steps": 20_000}},
-    "quick": {"repr": {"steps": 20_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 128, "num_negatives": 3,
-                       "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 500},
+    "quick": {"repr": {"steps": 4_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 128, "num_negatives": 3,
+                       "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 200},
               "policy": {**_POLICY, "steps": 5_000}},
     "smoke": {"repr": {"steps": 200, "batch_size": 16, "lr": 3e-4, "embed_dim": 32, "num_negatives": 3,
                        "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 50},

@@ -33,14 +33,24 @@ with the goal embedding φ(g) the mean of the task's goal images' embeddings. τ
 
 :class:`VIPRewardTransform` is the VIP reward as a TorchRL transform: goal embedding at reset, reward d(o) − d(o').
 
-Deviations from the paper (all profiles): a small conv encoder on 64-px renders instead of ResNet50 on 224-px
-frames, and our own simulated corpus instead of Ego4D (a 2-core CPU budget; ``paper`` keeps the published
-embedding width, optimiser and step counts). ``quick`` / ``smoke`` also shrink widths and step counts:
-| value | paper | quick | smoke |
-|---|---|---|---|
-| repr.steps | 2,000,000 | 20,000 | 200 |
-| repr.embed_dim | 1024 | 128 | 32 |
-| policy.steps | 20,000 | 5,000 | 100 |
+Deviations from the paper, each a config value where it is one:
+
+A small conv encoder on 64-px renders instead of ResNet50 on 224-px frames, and our own simulated corpus instead of
+Ego4D, in all profiles (a 2-core CPU budget; ``paper`` keeps the published embedding width, optimiser and step
+counts). ``quick`` / ``smoke`` also shrink widths and step counts:
+
+| value | paper | quick | smoke | why |
+|---|---|---|---|---|
+| repr.steps (corpus VIP; R3M alike) | 2,000,000 | 4,000 | 200 | CPU: ~3.5 min on one thread |
+| repr.indomain_steps (In-Domain VIP) | = repr.steps | 2,000 | = repr.steps | CPU: 4 tasks per seed, 20–30 videos |
+| repr.embed_dim | 1024 | 128 | 32 | CPU |
+| policy.steps | 20,000 | 5,000 | 100 | CPU |
+
+``quick`` is sized so that one seed of the whole VIP suite (7 methods × 4 tasks: 1 corpus VIP + 1 corpus R3M +
+4 in-domain VIP pre-trainings, 28 policy fits and evaluations) should take about 30–40 min on one thread. That is
+an estimate from measured pieces, not an end-to-end timing: ~52 ms per pre-training step (≈ 13 min for the six
+pre-trainings), ~7 s per wave of 10 evaluation episodes (≈ 12 min for 28 × 50 episodes), and the policy fits
+(Scratch-BC's end-to-end conv fit the largest, estimated at ≈ 1 min per task).
 The authors' ``log(1e-8 + mean(exp(·)))`` is computed here as logsumexp − log N (no 1e-8: equal to ~1e-8 relative).
 """
 from __future__ import annotations
@@ -65,7 +75,8 @@ PROFILES = {
         "policy": {**_POLICY, "steps": 20_000},
     },
     "quick": {
-        "repr": {**_REPR, "steps": 20_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 128, "log_every": 500},
+        "repr": {**_REPR, "steps": 4_000, "indomain_steps": 2_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 128,
+                 "log_every": 200},
         "policy": {**_POLICY, "steps": 5_000},
     },
     "smoke": {

@@ -14,6 +14,13 @@ Outputs:
   95 % CIs (bench/stats.py), learning curves and a bar chart (PNG under ``<results>/figures/<suite>/``), a header
   (profile, seeds, hardware, versions, total compute, the commands that regenerate it) and a deviations section.
   Other profiles found get ``<results>/<suite>-<profile>.md``.
+
+Suites laid out otherwise use the same tables through a few optional suite keys: ``tasks`` / ``column_noun`` (columns
+that are not mazes, bench.runner.load_suite), ``column_labels`` (column headers), ``group_label`` (a column showing
+each method's ``group``), ``seed_table_layout`` (a seed table with other column names, mapped onto
+setting/maze/method/mean/std by :func:`canonical_seed_table`, each method's row chosen by its ``seed_row``), a
+method's ``module`` (where its "Deviations" docstring section lives) and ``setting_notes`` (a module whose
+"Differences from the paper" docstring section the report quotes).
 """
 from __future__ import annotations
 
@@ -71,7 +78,31 @@ def load_seed_table(suite: dict) -> pd.DataFrame | None:
     name = suite.get("seed_table")
     if not name or not (DATA_DIR / name).is_file():
         return None
-    return pd.read_csv(DATA_DIR / name)
+    table = pd.read_csv(DATA_DIR / name)
+    return canonical_seed_table(table, suite) if suite.get("seed_table_layout") else table
+
+
+def canonical_seed_table(table: pd.DataFrame, suite: dict) -> pd.DataFrame:
+    """A seed table with its own column names (e.g. the VIP table's task, method, pretraining, success_mean,
+    success_std) as the columns the report reads: setting, maze (our column name), method (our display), mean, std.
+
+    ``suite["seed_table_layout"]``: ``column`` / ``mean`` / ``std`` (the seed's column names), ``names`` (our column
+    → the seed's name for it), ``setting`` (default: the suite's first); each method's ``seed_row`` ({seed column:
+    value}, default ``{"method": display}``) picks its rows.
+    """
+    layout = suite["seed_table_layout"]
+    ours = {seed_name: col for col, seed_name in layout.get("names", {}).items()}
+    setting = layout.get("setting", suite["settings"][0]["name"])
+    rows = []
+    for method in suite["methods"]:
+        chosen = table
+        for column, value in method.get("seed_row", {"method": method["display"]}).items():
+            chosen = chosen[chosen[column] == value]
+        for _, r in chosen.iterrows():
+            seed_col = r[layout.get("column", "maze")]
+            rows.append({"setting": setting, "maze": ours.get(seed_col, seed_col), "method": method["display"],
+                         "mean": r[layout.get("mean", "mean")], "std": r[layout.get("std", "std")]})
+    return pd.DataFrame(rows, columns=["setting", "maze", "method", "mean", "std"])
 
 
 def seed_value(seed: pd.DataFrame | None, setting: str, maze: str, method: str) -> tuple[float, float] | None:
@@ -92,14 +123,12 @@ def seed_average(seed: pd.DataFrame | None, setting: str, mazes: list[str], meth
     return float(np.mean([v[0] for v in vals]))
 
 
-def module_exists(algo: str | None) -> bool:
-    if not algo:
-        return False
+def module_exists(algo: str | None, module: str | None = None) -> bool:
+    """Whether the method's module file exists (``module``, else the registry's; algos/__init__.py imports none)."""
+    module = runner.method_module(algo, module) if algo else None
     try:
-        algos = importlib.import_module("algos")  # the registry only (algos/__init__.py imports no algorithm)
-        module = algos.ALGORITHMS[algo].split(":")[0]
-        return importlib.util.find_spec(module) is not None
-    except (ImportError, KeyError, AttributeError, ValueError):
+        return module is not None and importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
         return False
 
 
@@ -160,7 +189,7 @@ def build_table(suite: dict, records: list[dict], seed: pd.DataFrame | None) -> 
         table["columns"] += [(s["name"], m) for m in mazes] + [(s["name"], "avg")]
     for method in suite["methods"]:
         algo = method.get("algo")
-        if not algo or not (module_exists(algo) or algo in have_records):
+        if not algo or not (module_exists(algo, method.get("module")) or algo in have_records):
             status = "not implemented"
         elif algo not in have_records:
             status = "no runs"
@@ -193,7 +222,7 @@ def build_table(suite: dict, records: list[dict], seed: pd.DataFrame | None) -> 
             elif maze_means:
                 row[(s["name"], "avg")] = {"kind": "value", "mean": float(np.mean(maze_means)),
                                            "complete": len(maze_means) == len(mazes), "n_mazes": len(maze_means),
-                                           "n_mazes_total": len(mazes),
+                                           "n_mazes_total": len(mazes), "noun": suite["column_noun"],
                                            "seed_avg": sa}
             else:
                 row[(s["name"], "avg")] = {"kind": status if status != "ok" else "no runs", "seed_avg": sa}
@@ -215,7 +244,7 @@ def render_cell(cell: dict, bold: bool) -> str:
         if kind == "value":
             ours = f"{cell['mean']:.2f}"
             if not cell.get("complete"):
-                ours += f" ({cell['n_mazes']}/{cell['n_mazes_total']} mazes)"
+                ours += f" ({cell['n_mazes']}/{cell['n_mazes_total']} {cell.get('noun', 'maze')}s)"
             ours = f"**{ours}**" if bold else ours
         else:
             ours = {"n/a": "—"}.get(kind, kind)
@@ -240,11 +269,15 @@ def render_cell(cell: dict, bold: bool) -> str:
 
 def table_markdown(suite: dict, table: dict) -> str:
     labels = {s["name"]: s.get("label", s["name"]) for s in suite["settings"]}
-    header = ["Method"] + [f"{labels[s]} {m}" if m != "avg" else f"{labels[s]} **Average**" for s, m in table["columns"]]
+    columns = suite.get("column_labels", {})
+    groups = {m["display"]: m.get("group", "") for m in suite["methods"]}
+    lead = ["Method"] + ([suite["group_label"]] if suite.get("group_label") else [])
+    header = lead + [f"{labels[s]} {columns.get(m, m)}" if m != "avg" else f"{labels[s]} **Average**"
+                     for s, m in table["columns"]]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, row in table["rows"].items():
         cells = [render_cell(row[col], name in table["best"].get(col, ())) for col in table["columns"]]
-        lines.append("| " + " | ".join([name] + cells) + " |")
+        lines.append("| " + " | ".join([name] + ([groups[name]] if len(lead) > 1 else []) + cells) + " |")
     return "\n".join(lines)
 
 
@@ -394,6 +427,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
     report_cmd = " ".join([runner.CLI, "report", "--suite", shlex.quote(suite["name"]), "--results-dir",
                            shlex.quote(str(results_dir)), "--profile", profile])
     sweep_cmds = Counter((r.get("runner") or {}).get("command") or "" for r in records)
+    noun = suite["column_noun"]
     overrides = Counter(json.dumps((r.get("runner") or {}).get("overrides") or []) for r in records)
     L = [f"# {suite.get('title', suite['name'])}", ""]
     if profile == "smoke":
@@ -414,15 +448,15 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
     L.append(f"- generated {time.strftime('%Y-%m-%d %H:%M:%S %Z')} from result records only")
     L += ["", f"## Results ({suite.get('metric_label', '')})", "",
           "Each cell: ours `mean ± std (n seeds)` (sample std over seeds) · the seed document's published value. "
-          "Best of ours per column in **bold**. *Average* = mean over mazes of the per-maze means, as in the seed "
-          "(bold only when all mazes ran). `—`: the method is not evaluated in that setting; *not implemented*: no "
+          f"Best of ours per column in **bold**. *Average* = mean over {noun}s of the per-{noun} means, as in the "
+          f"seed (bold only when all {noun}s ran). `—`: the method is not evaluated in that setting; *not implemented*: no "
           "module in this suite; *no runs*: implemented but no finished record.", "",
           table_markdown(suite, table), ""]
-    L += ["## Aggregates: IQM and mean over mazes × seeds", "",
-          f"Stratified bootstrap over runs within each maze ({reps} replicates, percentile 95 % CIs; our own numpy "
+    L += [f"## Aggregates: IQM and mean over {noun}s × seeds", "",
+          f"Stratified bootstrap over runs within each {noun} ({reps} replicates, percentile 95 % CIs; our own numpy "
           "implementation in bench/stats.py, rliable's definitions).", ""]
     if agg:
-        L += ["| Method | Setting | IQM [95% CI] | Mean [95% CI] | runs | mazes |", "|---|---|---|---|---|---|"]
+        L += [f"| Method | Setting | IQM [95% CI] | Mean [95% CI] | runs | {noun}s |", "|---|---|---|---|---|---|"]
         for a in agg:
             L.append(f"| {a['method']} | {a['setting']} | {a['iqm'].fmt(2)} | {a['mean'].fmt(2)} | "
                      f"{a['iqm'].n_runs} | {', '.join(a['mazes'])} |")
@@ -457,17 +491,31 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
         L += [f"- `{p}`: a failed attempt written beside an existing record" for p in problems["side"]]
         L += [f"- `{p}`: schema {s!r}, current is {runner.current_schema()}" for p, s in problems["schema"]]
         L.append("")
+    L += setting_markdown(suite)
     L += deviations_markdown(suite, records)
     return "\n".join(L) + "\n"
 
 
+def setting_markdown(suite: dict) -> list[str]:
+    """The suite's "Differences from the paper" section (``setting_notes``: the module whose docstring holds it)."""
+    if not suite.get("setting_notes"):
+        return []
+    text = runner.module_section(suite["setting_notes"], "Differences from the paper")
+    if not text:
+        return ["## What differs from the paper's setting", "",
+                f"No \"Differences from the paper\" section in `{suite['setting_notes']}`'s docstring.", ""]
+    body = text.partition("\n\n")[2]  # without its heading line
+    return ["## What differs from the paper's setting", "",
+            f"*quoted from the docstring of `{suite['setting_notes']}`*", "", body.strip(), ""]
+
+
 def deviations_markdown(suite: dict, records: list[dict]) -> list[str]:
     L = ["## Deviations (quoted from each implemented method's module docstring)", ""]
-    any_section = False
+    any_section, shown = False, {}
     for method in suite["methods"]:
         algo = method.get("algo")
         recs = [r for r in records if r.get("algo") == algo]
-        if not algo or not (recs or module_exists(algo)):
+        if not algo or not (recs or module_exists(algo, method.get("module"))):
             continue
         texts = Counter((r.get("runner") or {}).get("deviations") for r in recs if (r.get("runner") or {}).get("deviations"))
         source = "as recorded with the runs"
@@ -476,11 +524,16 @@ def deviations_markdown(suite: dict, records: list[dict]) -> list[str]:
             if len(texts) > 1:
                 source += f" ({len(texts)} different versions among the runs; the most common shown)"
         else:
-            text = runner.deviations_section(algo)
+            text = runner.deviations_section(algo, method.get("module"))
             source = "from the module's current source (not recorded with the runs)"
         L.append(f"### {method['display']} (`{algo}`)")
         L.append("")
+        if text and text in shown:  # methods of one module (the VIP table's five VIP-encoder rows): quote it once
+            any_section = True
+            L += [f"Same section as {shown[text]} above ({source}).", ""]
+            continue
         if text:
+            shown[text] = method["display"]
             any_section = True
             L += [f"*{source}*", ""]
             if re.search(r"^=+( +=+)+\s*$", text, flags=re.M):  # a reST table: keep its layout verbatim

@@ -22,7 +22,10 @@ state         meaning                                                     the sw
 
 Interrupting (Ctrl-C) or a crash of the runner loses only runs in flight: every finished run's record is on disk.
 The job function and the config resolver are injectable (``Backend``), which is how tests drive the mechanics with a
-fake job.
+fake job. A suite may name its own backend (``"backend": "module:ATTRIBUTE"``, e.g. the VIP table's
+``bench.vip_train:BACKEND``); without one it runs ``bench.train`` on the maze datasets. A suite's columns are its
+``"mazes"``, or its ``"tasks"`` (``column_noun`` "task"): either way they become ``RunSpec.maze`` and the ``<maze>``
+folder of the record path, so the runner and the report treat both alike.
 """
 from __future__ import annotations
 
@@ -71,6 +74,10 @@ def load_suite(name: str) -> dict:
     suite = json.loads(path.read_text())
     suite.setdefault("name", name)
     suite.setdefault("profiles", list(PROFILES))
+    if "tasks" in suite:  # the columns of a task suite play the role of the mazes (RunSpec.maze, record folders)
+        suite.setdefault("mazes", list(suite["tasks"]))
+        suite.setdefault("column_noun", "task")
+    suite.setdefault("column_noun", "maze")
     for m in suite["methods"]:
         m.setdefault("settings", [s["name"] for s in suite["settings"]])
     return suite
@@ -105,7 +112,8 @@ def select_mazes(suite: dict, spec: str | None) -> list[str]:
     mazes = [t.strip() for t in spec.split(",") if t.strip()]
     for m in mazes:
         if m not in suite["mazes"]:
-            raise UsageError(f"unknown maze {m!r} in suite {suite['name']}; valid: {', '.join(suite['mazes'])}")
+            raise UsageError(f"unknown {suite.get('column_noun', 'maze')} {m!r} in suite {suite['name']}; "
+                             f"valid: {', '.join(suite['mazes'])}")
     return mazes
 
 
@@ -193,15 +201,21 @@ def supersede(path: Path, rec: dict | None) -> Path:
     return target
 
 
-def deviations_section(algo: str | None) -> str | None:
-    """The "Deviations" section of the algorithm module's docstring, read from its source (the module is not run)."""
-    if not algo:
-        return None
+def method_module(algo: str | None, module: str | None = None) -> str | None:
+    """The module of a suite method: its ``"module"`` key when the suite gives one, else the algorithm registry's."""
+    if module or not algo:
+        return module
     try:
-        algos = importlib.import_module("algos")
-        module_name = algos.ALGORITHMS[algo].split(":")[0]
-        spec = importlib.util.find_spec(module_name)
+        return importlib.import_module("algos").ALGORITHMS[algo].split(":")[0]
     except (ImportError, KeyError, AttributeError, ValueError):
+        return None
+
+
+def module_section(module_name: str | None, title: str) -> str | None:
+    """The section ``title`` of a module's docstring, read from its source (the module is not run)."""
+    try:
+        spec = importlib.util.find_spec(module_name) if module_name else None
+    except (ImportError, ValueError):
         return None
     if spec is None or not spec.origin or not os.path.exists(spec.origin):
         return None
@@ -209,7 +223,12 @@ def deviations_section(algo: str | None) -> str | None:
         doc = ast.get_docstring(ast.parse(Path(spec.origin).read_text()))
     except (OSError, SyntaxError):
         return None
-    return extract_section(doc or "", "Deviations")
+    return extract_section(doc or "", title)
+
+
+def deviations_section(algo: str | None, module: str | None = None) -> str | None:
+    """The "Deviations" section of the method module's docstring (``module``, else the registry's for ``algo``)."""
+    return module_section(method_module(algo, module), "Deviations")
 
 
 def extract_section(doc: str, title: str = "Deviations") -> str | None:
@@ -399,6 +418,11 @@ class Backend:
     prepare: Callable[[list, Any], None] = _default_prepare
 
 
+def suite_backend(suite: dict) -> Backend:
+    """The suite's own backend (``"backend": "module:ATTRIBUTE"``), else the maze backend (bench.train)."""
+    return _import_callable(suite["backend"]) if suite.get("backend") else Backend()
+
+
 def protocols_override(protocols: list[str]) -> str:
     return "eval.protocols=" + json.dumps(list(protocols))
 
@@ -421,7 +445,7 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
         algo = method["algo"]
         protocols = method_protocols(suite, method)
         run_overrides = list(overrides) + [protocols_override(protocols), f"threads={int(threads)}"]
-        deviations = deviations_section(algo)
+        deviations = deviations_section(algo, method.get("module"))
         for maze in mazes:
             for seed in seeds:
                 try:
@@ -602,8 +626,8 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     from rich.console import Console
 
     console = console or Console(stderr=True)
-    backend = backend or Backend()
     suite = load_suite(suite_name)
+    backend = backend or suite_backend(suite)
     check_profile(suite, profile)
     seed_list = parse_seeds(seeds, suite.get("default_seeds", (0, 1, 2))) if not isinstance(seeds, list) else seeds
     chosen_methods = select_methods(suite, methods)
@@ -688,7 +712,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--seeds", default=None,
                         help='a count ("3" = seeds 0,1,2), a list ("0,1,2"), a range ("0-4"); default: the suite\'s')
     parser.add_argument("--methods", default=None, help="comma list of registry names (qrl,gcbc) or display names")
-    parser.add_argument("--mazes", default=None, help="comma list, e.g. umaze,medium (default: all of the suite)")
+    parser.add_argument("--mazes", "--tasks", dest="mazes", default=None,
+                        help="comma list of the suite's columns, e.g. umaze,medium or reach,slide (default: all)")
     parser.add_argument("--jobs", type=int, default=None, help="runs side by side (default: cores // threads)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: 1)")
     parser.add_argument("--executor", default="local", choices=ex.EXECUTORS)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import platform
 import random
+import shutil
 import time
 from pathlib import Path
 
@@ -145,7 +146,6 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     sampler = GoalConditionedSampler(data, resolve_goal_specs(cfg), train["batch_size"], seed=cfg["seed"],
                                      success_radius=cfg["sampler"]["success_radius"], device=device)
     del data
-    logger = make_logger(cfg, work_dir)
 
     start_step, curve = 0, []
     checkpoint = _checkpoint_path(work_dir)
@@ -156,6 +156,9 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
             sampler.generator.set_state(state["sampler_rng"])
             torch.set_rng_state(state["torch_rng"])
             start_step, curve = state["step"], state["curve"]
+    if start_step == 0 and (work_dir / "logs").exists():
+        shutil.rmtree(work_dir / "logs")  # a fresh run: logs of an earlier (other-config) run must not be appended to
+    logger = make_logger(cfg, work_dir)
 
     record = {"schema": SCHEMA_VERSION, "status": "running", "algo": cfg["algo"], "maze": cfg["maze"],
               "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "config_hash": cfg_hash,

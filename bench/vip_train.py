@@ -6,7 +6,9 @@
    without language (:class:`algos.r3m.R3MLoss`) on the action-free corpus (:mod:`bench.vip_data`), VIP on the
    task's demo videos only (In-Domain), or none (Scratch-BC). The encoder is cached under
    ``<cache dir>/<kind>-<source>-<key>.pt`` with key = sha256(data set checksums, repr config, seed), so the four
-   tasks × the policy methods of one seed pre-train each corpus representation once.
+   tasks × the policy methods of one seed pre-train each corpus representation once (a lock file beside it makes
+   runs side by side wait for the one training it instead of training it again). In-Domain VIP takes the profile's
+   ``repr.indomain_steps`` where it has one (quick: fewer steps on 20–30 demo videos than on the corpus).
 2. **Policy** on the task's demos: a = tanh(MLP(BatchNorm([φ(o), proprio]))), φ frozen, fitted by
    :class:`algos.vip.RWRLoss` with w = exp(τ·R), R = d(o) − d(o′) under φ and the mean embedding of the successful
    demos' last frames as the goal; τ = 0.1 (1 for the task with failures) for ``*_rwr``, τ = 0 for ``*_bc``. With φ
@@ -16,22 +18,57 @@
    together with one batched policy call per step. Evaluation episode seeds depend on the task only (the same
    episodes for every method and training seed: paired comparisons).
 
-Record (results/runs/vip_offline_rl/<method>/<task>/<profile>-seed<k>.json by convention)::
+Record (results/runs/vip_offline_rl/<method>/<task>/<profile>-seed<k>.json)::
 
     {"schema": 1, "status": "ok" | "failed", "suite": "vip_offline_rl", "method", "task", "profile", "seed",
+     "algo": method, "maze": task,   # the runner's / report's generic keys (docs/interfaces.md)
      "config": {...}, "config_hash", "data": {name: sha256 of frames},
-     "metrics": {"success": %, "success_se": %, "rollouts": N, "episode_success": [0/1, ...],
-                 "repr": {"cached": bool, "path": ..., "train_s": ...}},
+     "metrics": {"fixed_goal": {"success": %, "success_se": %, "episodes": N},   # the report's protocol layout
+                 "success": %, "success_se": %, "rollouts": N, "episode_success": [0/1, ...],
+                 "repr": {"cached": bool, "path": ..., "train_s": ...}, "policy": {...}, "eval_s": ...},
      "curve": [{"phase": "repr" | "policy", "step": k, "loss_...": ...}], "failure": null | {...},
      "versions": {...}, "device": "cpu", "threads": 1, "wall_time_s": ...}
 
-CLI: ``python -m bench.vip_train --method vip_rwr --task reach --profile quick --seed 0 --set repr.steps=3000
---out results/runs/...json``.
+As a runner suite (bench/suites/vip_offline_rl.json, ``"backend": "bench.vip_train:BACKEND"``): ``python -m bench
+sweep --suite vip_offline_rl --profile quick --seeds 0,`` resolves every (method, task, seed) with :func:`resolve`,
+builds the missing data sets once in the parent (:func:`prepare`), runs :func:`run` per job and writes
+``results/vip_offline_rl.md``; resuming, config hashes and failed records are the runner's (bench/runner.py).
+
+CLI (one run): ``python -m bench.vip_train --method vip_rwr --task reach --profile quick --seed 0 --set
+repr.steps=3000 --out results/runs/...json``.
+
+Differences from the paper's setting:
+
+The report quotes this section; the seed's numbers stand beside ours for orientation only.
+
+- **Tasks**: four simulated Fetch tasks (gymnasium-robotics v4 Reach / Push / PickAndPlace / Slide in MuJoCo),
+  each one fixed-goal task instance with varied initial states, instead of the paper's four real-robot tasks on a
+  Franka arm (CloseDrawer, PushBottle, PlaceMelon, FoldTowel). Columns are paired with the seed's only for
+  orientation: Slide is the task with failure demos, as CloseDrawer is in the seed (``bench.vip_data.FAILURE_TASK``);
+  Push ↔ PushBottle and PickAndPlace ↔ PlaceMelon by name; Reach ↔ FoldTowel is the pair left over. The tasks
+  differ, so no cell is a like-for-like comparison.
+- **Observations**: 64-px RGB renders (goal marker hidden) + 10-d proprioception; actions [dx, dy, dz, gripper]
+  (0.05 m per unit per step); episodes of 50 steps (Fetch's horizon, dt 0.04 s); success = Fetch's ``is_success``
+  (within 5 cm of the goal) at the last step.
+- **Representations**: a small Nature-DQN conv encoder (embedding 1024 / 128 / 32 in paper / quick / smoke) instead
+  of ResNet-50 on 224-px frames, pre-trained on a local action-free Fetch corpus (all four tasks: the scripted
+  expert on other goals, on decoy goals with more noise, and random exploration; 60 videos per task in quick, 500
+  in paper; episode seeds disjoint from the demos) instead of Ego4D's human videos. Pre-training steps are cut in
+  quick (algos/vip.py, algos/r3m.py: Deviations).
+- **R3M without language**: only R3M's time-contrastive term and L1/L2 penalties (our corpus has no language
+  annotations), same encoder and augmentation as VIP.
+- **Demonstrations**: scripted noisy experts (action noise σ = 0.1), not human demonstrations; 20 successful demos per
+  task, Slide 10 successes + 10 natural and 10 decoy-goal failures (the seed's 10 + 20 recipe); smoke uses 2 / 1+1+1.
+- **Evaluation**: 100 (paper) / 50 (quick) simulated episodes per run, the same episode seeds for every method and
+  training seed, instead of a handful of real trials. Our ± is the std over training seeds; the seed's ± looks like
+  the Bernoulli std over its trials (50 ± 50, 30 ± 46, 90 ± 30).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
+import fcntl
 import hashlib
 import json
 import math
@@ -48,7 +85,7 @@ from torch import nn
 
 from algos import r3m as r3m_mod
 from algos import vip as vip_mod
-from bench import fetch, vip_data
+from bench import fetch, runner, vip_data
 from bench.config import apply_override
 from bench.datasets import dataset_root
 from bench.records import SCHEMA_VERSION, config_hash, package_versions, write_json_atomic
@@ -71,6 +108,7 @@ TABLE_NAMES = {
     "indomain_vip_rwr": ("VIP-RWR", "in-domain"), "indomain_vip_bc": ("VIP-BC", "in-domain"),
 }
 EVAL_ROLLOUTS = {"paper": 100, "quick": 50, "smoke": 2}
+PROTOCOL = "fixed_goal"  # the one evaluation protocol (the runner passes it as eval.protocols; the report reads it)
 
 
 def check_method(method: str) -> str:
@@ -87,6 +125,9 @@ def resolve(method: str, task: str, profile: str, seed: int = 0, overrides: Iter
     repr_profiles = r3m_mod.PROFILES if spec["repr"] == "r3m" else vip_mod.PROFILES
     base = repr_profiles[profile]
     repr_cfg = {"kind": spec["repr"], "source": spec["source"], **copy.deepcopy(base["repr"])}
+    indomain_steps = repr_cfg.pop("indomain_steps", None)  # a profile's budget for pre-training on the 20-30 demos
+    if spec["source"] == "demos" and indomain_steps is not None:
+        repr_cfg["steps"] = indomain_steps
     policy = {k: v for k, v in base["policy"].items() if k != "tau_with_failures"}
     policy["log_every"] = max(int(policy["steps"]) // 20, 1)
     if spec["policy"] == "bc":
@@ -100,13 +141,15 @@ def resolve(method: str, task: str, profile: str, seed: int = 0, overrides: Iter
         "data": {"profile": profile, "seed": 0, "root": None},
         "repr": repr_cfg,
         "policy": policy,
-        "eval": {"rollouts": EVAL_ROLLOUTS[profile], "envs": 10},
+        "eval": {"protocols": [PROTOCOL], "rollouts": EVAL_ROLLOUTS[profile], "envs": 10},
         "cache": {"dir": None},
     }
     for assignment in overrides:
         apply_override(cfg, assignment)
     check_method(cfg["method"])
     vip_data.check_task(cfg["task"])
+    if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
+        raise ValueError(f"eval.protocols of a VIP-table run must be [{PROTOCOL!r}], got {cfg['eval']['protocols']}")
     return cfg
 
 
@@ -142,6 +185,31 @@ def _repr_videos(cfg):
     return data["frames"], data["length"], {manifest["name"]: manifest["sha256"]["frames"]}
 
 
+def log_step(sums: dict, out, curve: list, phase: str, step: int, steps: int, log_every: int) -> bool:
+    """Add one step's outputs to ``sums``; every ``log_every`` steps (and at the last) append their means to
+    ``curve`` and empty ``sums``. Returns whether it appended."""
+    for k in out.keys():
+        sums[k] = sums.get(k, 0.0) + float(out[k].detach())
+    if (step + 1) % log_every and step + 1 != steps:
+        return False
+    n = (step % log_every) + 1
+    curve.append({"phase": phase, "step": step + 1, **{k: v / n for k, v in sums.items()}})
+    sums.clear()
+    return True
+
+
+@contextlib.contextmanager
+def _cache_lock(path: Path):
+    """An exclusive ``flock`` on ``<path>.lock`` for the duration of the block (released if the process dies)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(f".{path.name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
     """The (cached) pre-trained encoder for ``cfg``: ``(encoder, info, curve)``."""
     r = cfg["repr"]
@@ -152,51 +220,47 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
                                      "version": 1}, sort_keys=True).encode()).hexdigest()[:16]
     where = cfg["task"] if r["source"] == "demos" else "corpus"
     path = _cache_dir(cfg) / f"{r['kind']}-{where}-{key}.pt"
-    if path.exists():
-        state = torch.load(path, weights_only=False)
-        encoder.load_state_dict(state["encoder"])
-        return encoder, {"cached": True, "path": str(path), "train_s": state["train_s"], "sources": sources}, \
-            state["curve"]
-    generator = _seed_all(int(cfg["seed"]) * 1000 + 1)
-    common = {"num_negatives": int(r["num_negatives"]), "l1_weight": float(r["l1_weight"]),
-              "l2_weight": float(r["l2_weight"]), "crop_scale": r["crop_scale"], "generator": generator}
-    if r["kind"] == "vip":
-        loss = vip_mod.VIPLoss(encoder, gamma=float(r["gamma"]), **common)
-        sample = vip_mod.sample_vip_batch
-    else:
-        loss = r3m_mod.R3MLoss(encoder, **common)
-        sample = r3m_mod.sample_r3m_batch
-    optim = torch.optim.Adam(encoder.parameters(), lr=float(r["lr"]))
-    steps, B, log_every = int(r["steps"]), int(r["batch_size"]), max(int(r["log_every"]), 1)
-    curve, sums, started = [], {}, time.perf_counter()
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    with _cache_lock(path):  # runs side by side that need this encoder: one trains it, the others load it
+        if path.exists():
+            state = torch.load(path, weights_only=False)
+            encoder.load_state_dict(state["encoder"])
+            return encoder, {"cached": True, "path": str(path), "train_s": state["train_s"], "sources": sources}, \
+                state["curve"]
+        generator = _seed_all(int(cfg["seed"]) * 1000 + 1)
+        common = {"num_negatives": int(r["num_negatives"]), "l1_weight": float(r["l1_weight"]),
+                  "l2_weight": float(r["l2_weight"]), "crop_scale": r["crop_scale"], "generator": generator}
+        if r["kind"] == "vip":
+            loss = vip_mod.VIPLoss(encoder, gamma=float(r["gamma"]), **common)
+            sample = vip_mod.sample_vip_batch
+        else:
+            loss = r3m_mod.R3MLoss(encoder, **common)
+            sample = r3m_mod.sample_r3m_batch
+        optim = torch.optim.Adam(encoder.parameters(), lr=float(r["lr"]))
+        steps, B, log_every = int(r["steps"]), int(r["batch_size"]), max(int(r["log_every"]), 1)
+        curve, sums, started = [], {}, time.perf_counter()
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    with Progress(TextColumn(f"[bold]{r['kind']} on {where}[/]"), BarColumn(), MofNCompleteColumn(),
-                  TimeRemainingColumn(), disable=quiet) as progress:
-        bar = progress.add_task("repr", total=steps)
-        for step in range(steps):
-            batch = sample(videos, lengths, B, generator)
-            out = loss(TensorDict(batch, batch_size=[B]))
-            total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
-            if not torch.isfinite(total):
-                raise FloatingPointError(f"representation loss is {float(total)} at step {step}")
-            optim.zero_grad(set_to_none=True)
-            total.backward()
-            optim.step()
-            for k in out.keys():
-                sums[k] = sums.get(k, 0.0) + float(out[k].detach())
-            if (step + 1) % log_every == 0 or step + 1 == steps:
-                n = (step % log_every) + 1
-                curve.append({"phase": "repr", "step": step + 1, **{k: v / n for k, v in sums.items()}})
-                sums = {}
-                progress.update(bar, completed=step + 1)
-    train_s = time.perf_counter() - started
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save({"encoder": encoder.state_dict(), "curve": curve, "train_s": train_s, "repr": body,
-                "sources": sources, "seed": cfg["seed"]}, tmp)
-    os.replace(tmp, path)
-    return encoder, {"cached": False, "path": str(path), "train_s": train_s, "sources": sources}, curve
+        with Progress(TextColumn(f"[bold]{r['kind']} on {where}[/]"), BarColumn(), MofNCompleteColumn(),
+                      TimeRemainingColumn(), disable=quiet) as progress:
+            bar = progress.add_task("repr", total=steps)
+            for step in range(steps):
+                batch = sample(videos, lengths, B, generator)
+                out = loss(TensorDict(batch, batch_size=[B]))
+                total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
+                if not torch.isfinite(total):
+                    raise FloatingPointError(f"representation loss is {float(total)} at step {step}")
+                optim.zero_grad(set_to_none=True)
+                total.backward()
+                optim.step()
+                if log_step(sums, out, curve, "repr", step, steps, log_every):
+                    progress.update(bar, completed=step + 1)
+        train_s = time.perf_counter() - started
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        torch.save({"encoder": encoder.state_dict(), "curve": curve, "train_s": train_s, "repr": body,
+                    "sources": sources, "seed": cfg["seed"]}, tmp)
+        os.replace(tmp, path)
+        return encoder, {"cached": False, "path": str(path), "train_s": train_s, "sources": sources}, curve
 
 
 @torch.no_grad()
@@ -249,12 +313,7 @@ def train_policy(cfg, demos: TensorDict, encoder: nn.Module | None, generator: t
         optim.zero_grad(set_to_none=True)
         out["loss_rwr"].backward()
         optim.step()
-        for k in out.keys():
-            sums[k] = sums.get(k, 0.0) + float(out[k].detach())
-        if (step + 1) % log_every == 0 or step + 1 == steps:
-            n = (step % log_every) + 1
-            curve.append({"phase": "policy", "step": step + 1, **{k: v / n for k, v in sums.items()}})
-            sums = {}
+        log_step(sums, out, curve, "policy", step, steps, log_every)
     if encoder is not None:
         net.encoder = encoder  # same head, now reading pixels through the frozen encoder
     net.eval()
@@ -301,7 +360,8 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
     started = time.perf_counter()
     record_path = Path(record_path)
     record = {"schema": SCHEMA_VERSION, "status": "running", "suite": SUITE, "method": cfg["method"],
-              "task": cfg["task"], "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg,
+              "task": cfg["task"], "algo": cfg["method"], "maze": cfg["task"],  # generic keys: runner, report
+              "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg,
               "config_hash": config_hash(cfg), "data": {}, "metrics": {}, "curve": [], "failure": None,
               "versions": package_versions(), "device": "cpu", "threads": int(cfg["threads"])}
     phase = "data"
@@ -324,7 +384,9 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
         episodes = evaluate(net, cfg["task"], int(cfg["eval"]["rollouts"]), int(cfg["eval"]["envs"]))
         n = len(episodes)
         p = sum(episodes) / n
-        record["metrics"] = {"success": 100.0 * p, "success_se": 100.0 * math.sqrt(p * (1 - p) / n),
+        success, success_se = 100.0 * p, 100.0 * math.sqrt(p * (1 - p) / n)
+        record["metrics"] = {PROTOCOL: {"success": success, "success_se": success_se, "episodes": n},
+                             "success": success, "success_se": success_se,
                              "rollouts": n, "episode_success": episodes, "repr": repr_info,
                              "policy": policy_info, "eval_s": time.perf_counter() - eval_started}
         record["status"] = "ok"
@@ -341,6 +403,29 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
     record["wall_time_s"] = time.perf_counter() - started
     write_json_atomic(record_path, record)
     return record
+
+
+# ------------------------------------------------------------------------------------------------- runner
+def implemented(method: str | None) -> tuple[bool, str]:
+    if method in METHODS:
+        return True, ""
+    return False, f"not implemented (not a VIP-table method; valid: {', '.join(METHODS)})"
+
+
+def prepare(specs: list, console) -> None:
+    """Build the demo sets and the corpus the runs need, once, in the parent (jobs side by side must not race)."""
+    needed: dict[tuple, set] = {}
+    for spec in specs:
+        d = spec.cfg["data"]
+        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(spec.cfg["task"])
+    for (profile, seed, root), tasks in needed.items():
+        ordered = tuple(t for t in vip_data.TASK_NAMES if t in tasks)
+        console.print(f"VIP data ({profile}, seed {seed}): checking / building the demos of {', '.join(ordered)} "
+                      f"and the corpus")
+        vip_data.ensure(profile, seed, root=root, tasks=ordered, quiet=True)
+
+
+BACKEND = runner.Backend(resolve=resolve, job="bench.vip_train:run", implemented=implemented, prepare=prepare)
 
 
 def main(argv=None) -> None:

@@ -381,7 +381,7 @@ def test_learns_on_tiny_maze_beats_untrained(algo, protocol, umaze_name, tmp_pat
     config = pytest.importorskip("bench.config")
     train = pytest.importorskip("bench.train")
     common = ["dataset.size=30000", "eval.episodes=100"]
-    cfg = config.resolve(algo, "umaze", "quick", 0, common + ["train.steps=4000", "train.eval_every=0"])
+    cfg = config.resolve(algo, "umaze", "quick", 0, common + ["train.steps=5000", "train.eval_every=0"])
     rec = train.run(cfg, tmp_path / f"{algo}.json", quiet=True)
     cfg0 = config.resolve(algo, "umaze", "quick", 0, common + ["train.steps=0", "train.eval_every=0"])
     rec0 = train.run(cfg0, tmp_path / f"{algo}0.json", quiet=True)

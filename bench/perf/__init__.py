@@ -11,7 +11,8 @@ import torch
 
 from bench.perf.common import gemm_peak_gflops
 
-GROUPS = {"foundation": "bench.perf.foundation", "qrl": "bench.perf.qrl", "crl_msg": "bench.perf.crl_msg"}
+GROUPS = {"foundation": "bench.perf.foundation", "qrl": "bench.perf.qrl", "crl_msg": "bench.perf.crl_msg",
+          "vip": "bench.perf.vip"}
 
 
 def _cell(value) -> str:
