@@ -88,11 +88,26 @@ BC weight             0.5                       0.05                the value te
                                                                     policy that fails medium/large (below)
 ====================  ========================  ==================  ================================================
 
-Measured with ``quick`` (umaze, the suite's 1M-step dataset, seed 0, ``bench.train.run``; 500 evaluation episodes
-per protocol): single-goal D4RL-normalised 125.6 ± 1.7 (97.8 % success), multi-goal 113.2 ± 2.9 (89.8 %). λ rose
-to ≈ 165 and the constraint was met (violation ≤ 0) from ≈ 11k steps. The 50-episode curve evaluations at 5k / 10k /
-15k gave single-goal −17 / −16 / −9 and multi-goal 59 / 72 / 64, so the single-goal policy formed late. Wall time
-38 min on one thread of a heavily shared machine (≈ 115 ms/step; the 10–15 min target assumes a quiet core).
+Measured with ``quick`` (the suite's 1M-step datasets, 500 evaluation episodes per protocol, D4RL-normalised,
+``python -m bench sweep --suite qrl_maze2d --profile quick --seeds 3 --methods qrl``; records in
+results/runs/qrl_maze2d/qrl/), seeds 0 / 1 / 2:
+
+=========  ==========================  =========================  ==================================
+maze       single-goal                 multi-goal                 GCBC quick (single / multi, 3 seeds)
+=========  ==========================  =========================  ==================================
+umaze      109.2 / −13.5 / 16.3        146.7 / 113.0 / 99.1       121.0 ± 19.0 / 144.7 ± 2.2
+medium     88.7 / 157.0 / 166.5        125.5 / 128.7 / 123.1      137.3 ± 14.2 / 158.8 ± 1.5
+large      2.2 / 5.7 / (see report)    119.3 / 133.7 / (report)   94.6 ± 81.2 / 174.4 ± 0.7
+=========  ==========================  =========================  ==================================
+
+The critic is not the problem: in every run λ rose to ≈ 165–170 and the constraint was met (violation ≤ 0) from
+≈ 11k steps, d(s, random g) settled at ≈ 80 (umaze). The policy is: single-goal success swings between evaluation
+points (umaze seed 1: 50-episode curve −17 / 59 / −10 / −14 at 5k / 10k / 15k / 20k) and the actor's sampled actions
+stay wide (pre-tanh std ≈ 1.5, kept up by the BC term on the dataset's clipped ±1 actions), so at this budget the
+value term steers the deterministic action only weakly. With the previous quick actor (lr 3e-4 by the budget rule,
+BC 0.05) medium and large scored ≈ −5 / 22 (seed 0); the prototype's actor settings (lr 1e-3, BC 0.5) give the
+numbers above: QRL quick ties GCBC on medium single-goal, loses elsewhere, and does not yet show the value-method
+advantage on goals that must be held. Run wall time 770–920 s on one thread (two runs side by side).
 
 *Budget-aware rule for λ and the actor.* Adam moves a parameter by about ``lr`` per step whatever the gradient's
 scale, so the distance ``λ_raw`` (and the actor's weights) can travel in a run is ``≈ lr · steps``. The published
