@@ -353,7 +353,8 @@ def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
         "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
     argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
             "--no-report", "--methods", "gcbc", "--mazes", "umaze,medium,large", "--seeds", "2", "--jobs", "2",
-            "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=0.5"]
+            "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=2.0"]  # a wide window: the signal must
+    # land while runs are in flight even on a loaded machine (with 0.5 s the whole sweep once finished first)
     proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=REPO, start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
