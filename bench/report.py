@@ -169,6 +169,15 @@ def cell_stats(values: list[float]) -> tuple[float, float, int]:
     return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else float("nan"), int(a.size)
 
 
+def evaluation_se(per_run_se: list[float]) -> float:
+    """Standard error of a cell's mean from evaluation noise alone: the runs' own episode standard errors
+    (``<metric>_se`` in each record), combined as sqrt(Σ se²) / n; NaN when no record carries one."""
+    if not per_run_se:
+        return float("nan")
+    a = np.asarray(per_run_se, dtype=float)
+    return float(np.sqrt(np.square(a).sum()) / a.size)
+
+
 def scores(records: list[dict], algo: str, maze: str, protocol: str, metric: str) -> list[float]:
     out = []
     for rec in records:
@@ -207,12 +216,13 @@ def build_table(suite: dict, records: list[dict], seed: pd.DataFrame | None) -> 
                 else:
                     vals = scores(records, algo, maze, s["protocol"], metric)
                     mu, sd, n = cell_stats(vals)
+                    eval_se = evaluation_se(scores(records, algo, maze, s["protocol"], f"{metric}_se"))
                     n_failed = sum(1 for r in records if r.get("status") == "failed" and r.get("algo") == algo
                                    and r.get("maze") == maze)
                     kind = "value" if n else (f"failed ({n_failed} run{'s' if n_failed != 1 else ''})"
                                               if n_failed else "no runs")
                     cell = {"kind": kind, "mean": mu, "std": sd, "n": n, "seed": sv, "values": vals,
-                            "failed": n_failed}
+                            "failed": n_failed, "eval_se": eval_se}
                     if n:
                         maze_means.append(mu)
                 row[(s["name"], maze)] = cell
@@ -261,7 +271,8 @@ def render_cell(cell: dict, bold: bool) -> str:
         ours = f"{cell['mean']:.2f}{sd}"
         ours = f"**{ours}**" if bold else ours
         failed = f", {cell['failed']} failed" if cell.get("failed") else ""
-        ours += f" ({cell['n']} seed{'s' if cell['n'] != 1 else ''}{failed})"
+        se = f"; eval se {cell['eval_se']:.1f}" if np.isfinite(cell.get("eval_se", float("nan"))) else ""
+        ours += f" ({cell['n']} seed{'s' if cell['n'] != 1 else ''}{failed}{se})"
     else:
         ours = {"n/a": "—"}.get(kind, kind)
     return f"{ours} · {seed_txt}"
@@ -447,7 +458,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
         L.append("- **regenerate the runs**: " + "; ".join(f"`{c}`" for c in cmds))
     L.append(f"- generated {time.strftime('%Y-%m-%d %H:%M:%S %Z')} from result records only")
     L += ["", f"## Results ({suite.get('metric_label', '')})", "",
-          "Each cell: ours `mean ± std (n seeds)` (sample std over seeds) · the seed document's published value. "
+          "Each cell: ours `mean ± std (n seeds; eval se)` (sample std over seeds; *eval se*: the standard error of the mean from the evaluation episodes alone) · the seed document's published value. "
           f"Best of ours per column in **bold**. *Average* = mean over {noun}s of the per-{noun} means, as in the "
           f"seed (bold only when all {noun}s ran). `—`: the method is not evaluated in that setting; *not implemented*: no "
           "module in this suite; *no runs*: implemented but no finished record.", "",

@@ -83,7 +83,12 @@ def test_tidy_csv(populated):
     assert set(df[df.algo == "msg"]["protocol"]) == {"single_goal"}
 
 
-def _table_rows(md: str) -> dict[str, list[str]]:
+EVAL_SE = re.compile(r"; eval se [0-9.]+")
+
+
+def _table_rows(md: str, keep_eval_se: bool = False) -> dict[str, list[str]]:
+    """Cells by method and column; the "; eval se x" part (tested on its own) is dropped unless asked for."""
+    md = md if keep_eval_se else EVAL_SE.sub("", md)
     lines = [l for l in md.splitlines() if l.startswith("| ")]
     header = [c.strip() for c in lines[0].strip("|").split("|")]
     rows = {}
@@ -116,6 +121,9 @@ def test_markdown_table_layout_values_and_seed_numbers(populated):
     assert rows["MSG (#critic=64)"]["Single-Goal umaze"].startswith(f"{np.mean(m):.2f} ± {np.std(m, ddof=1):.2f} (2 seeds)")
     assert rows["MSG (#critic=64)"]["Multi-Goal large"] == "— · seed —"
     assert rows["MSG (#critic=64)"]["Single-Goal medium"].startswith("no runs · seed 57.00 ± 17.20")
+    # the records carry episode standard errors: each value cell states the evaluation se of its mean
+    with_se = _table_rows(md.split("## Results")[1], keep_eval_se=True)
+    assert re.search(r"\(3 seeds; eval se [0-9.]+\)", with_se["GCBC"]["Single-Goal medium"])
     # averages: mean over mazes of per-maze means; the seed's own average beside it; MSG's is partial -> marked
     qa = np.mean([np.mean([fake_score("qrl", mz, s, "multi_goal") for s in range(3)]) for mz in suite["mazes"]])
     assert rows["QRL"]["Multi-Goal **Average**"] == f"**{qa:.2f}** · seed 165.07"
@@ -251,5 +259,12 @@ def test_sweep_writes_the_report_at_the_end(tmp_path):
     c = Console(file=io.StringIO(), width=200)
     assert runner.main(args, backend=FAKE, console=c) == 0
     md = (tmp_path / "results" / f"{SUITE}.md").read_text()
-    assert "**profile**: `smoke`" in md and "(2 seeds)" in md
+    assert "**profile**: `smoke`" in md and "(2 seeds" in md
     assert "sweep --suite qrl_maze2d --profile smoke --seeds 2 --methods gcbc --mazes umaze" in md
+
+
+def test_evaluation_se_combines_the_runs_episode_errors():
+    # two runs with episode standard errors 3 and 4: the mean's evaluation se is sqrt(9 + 16) / 2
+    assert report.evaluation_se([3.0, 4.0]) == pytest.approx(2.5)
+    assert report.evaluation_se([5.0]) == pytest.approx(5.0)
+    assert np.isnan(report.evaluation_se([]))

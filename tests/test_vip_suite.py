@@ -151,6 +151,7 @@ def test_unknown_task_or_method_names_the_valid_ones(tmp_path):
 
 # ------------------------------------------------------------------------------------------------- report
 def _table(md: str) -> tuple[list[str], dict[str, dict[str, str]]]:
+    md = re.sub(r"; eval se [0-9.]+", "", md)  # the evaluation-se suffix is tested in tests/test_report.py
     lines = [ln for ln in md.split("## Results")[1].split("\n## ")[0].splitlines() if ln.startswith("|")]
     header = [c.strip() for c in lines[0].strip("|").split("|")]
     rows = {}
