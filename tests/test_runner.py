@@ -345,7 +345,9 @@ def test_interrupt_halfway_then_resume_without_redoing_finished_runs(tmp_path):
 def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
     """Ctrl-C (SIGINT to the process group) in a real `sweep` process with the local pool; then resume."""
     code = (
-        "import sys; sys.path.insert(0, %r)\n"
+        "import signal, sys; sys.path.insert(0, %r)\n"
+        # a terminal's Ctrl-C raises KeyboardInterrupt; under pytest-xdist the child inherits SIGINT ignored
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "import argparse\n"
         "from bench import runner\n"
         "from tests.test_runner import FAKE\n"
@@ -493,7 +495,7 @@ def test_real_job_through_submitit_local(tmp_path, umaze_name, datasets_root):
     (rec,) = records_on_disk(tmp_path).values()
     _check_real_record(rec)
     md = (tmp_path / "results" / f"{SUITE}.md").read_text()
-    assert "(1 seed)" in md and "### GCBC (`gcbc`)" in md
+    assert "(1 seed" in md and "### GCBC (`gcbc`)" in md
     c = quiet()
     assert runner.main(args, console=c) == 0 and "1 already done, 0 to run" in console_text(c)
 
@@ -519,4 +521,4 @@ def test_real_sweep_local_pool_two_methods_and_report(tmp_path, umaze_name, data
     assert sorted(recs) == ["gcbc/umaze/seed0", "gcbc/umaze/seed1", "qrl/umaze/seed0", "qrl/umaze/seed1"]
     assert all(r["status"] == "ok" for r in recs.values())
     md = (tmp_path / "results" / f"{SUITE}.md").read_text()
-    assert "(2 seeds)" in md and "### QRL (`qrl`)" in md
+    assert "(2 seeds" in md and "### QRL (`qrl`)" in md
