@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
 from algos import r3m, vip
@@ -42,8 +43,6 @@ def _encoder_update(kind: str, profile: str):
     batch_size = int(cfg["batch_size"])
 
     def step():
-        from tensordict import TensorDict
-
         td = TensorDict(sample(videos, lengths, batch_size, gen), batch_size=[batch_size])
         out = loss(td)
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
