@@ -409,6 +409,7 @@ class QRLLoss(LossModule):
         self.dynamics_weight = float(loss_cfg["dynamics_weight"])
         self.bc_weight = float(loss_cfg["bc_weight"])
         self.bc_clip = float(loss_cfg.get("bc_clip", 0.999))
+        self.actor_future_goals = bool(loss_cfg.get("actor_future_goals", False))
         self.bf16 = bf16
         self._terms = torch.compile(self._compute_terms) if compile else self._compute_terms
 
@@ -436,24 +437,32 @@ class QRLLoss(LossModule):
         return (push, constraint, dynamics), (z, p_next), metrics
 
     # -- actor terms -----------------------------------------------------------------------------------------------
-    def _actor_terms(self, s, s_next, g_future, a_data, critic_latents):
+    def _actor_terms(self, s, s_next, g_future, a_data, critics_out):
         B = s.shape[0]
         loc, scale = self.actor(torch.cat([s, s], 0), torch.cat([s_next.roll(1, 0), g_future], 0))
-        loc_pi, loc_bc = loc.split(B, 0)
-        scale_pi, scale_bc = scale.split(B, 0)
+        # value goals: random states (Maze2D recipe); with ``actor_future_goals`` also the BC batch's future states
+        # (the official code's default, ``add_goal_as_future_state``), which reuses the BC half of the actor call
+        n_value = 2 * B if self.actor_future_goals else B
+        loc_pi, scale_pi = loc[:n_value], scale[:n_value]
+        loc_bc, scale_bc = loc[B:], scale[B:]
         action = torch.tanh(loc_pi + scale_pi * torch.randn_like(loc_pi))  # reparameterised tanh-Gaussian sample
         dists = []
-        for critic, (z, p_next) in zip(self.critics, critic_latents):
+        for critic, (z, p_next) in zip(self.critics, critics_out):
             frozen_dyn = {n: v.detach() for n, v in critic.dynamics.named_parameters()}
             frozen_proj = {n: v.detach() for n, v in critic.projector.named_parameters()}
-            z_pred = critic.predict_next(z.detach(), action, frozen_dyn)
+            z_src, p_goal = z.detach(), p_next.detach().roll(1, 0)
+            if self.actor_future_goals:
+                with torch.no_grad():
+                    p_future = critic.projector(critic.encoder(g_future))
+                z_src, p_goal = torch.cat([z_src, z_src], 0), torch.cat([p_goal, p_future], 0)
+            z_pred = critic.predict_next(z_src, action, frozen_dyn)
             p_pred = functional_call(critic.projector, frozen_proj, (z_pred,))
-            dists.append(critic.iqe(p_pred, p_next.detach().roll(1, 0), raw_alpha=critic.iqe.raw_alpha.detach()))
+            dists.append(critic.iqe(p_pred, p_goal, raw_alpha=critic.iqe.raw_alpha.detach()))
         dist_max = torch.stack(dists, -1).amax(-1)
         loss_actor = dist_max.mean()
         log_prob = clipped_tanh_normal_log_prob(loc_bc, scale_bc, a_data, self.bc_clip)
         loss_bc = -self.bc_weight * log_prob.mean()
-        return loss_actor, loss_bc, {"bc_log_prob": log_prob.mean(), "actor_std": scale_pi.mean()}
+        return loss_actor, loss_bc, {"bc_log_prob": log_prob.mean(), "actor_std": scale[:B].mean()}
 
     def _compute_terms(self, s, s_next, a, g_future):
         losses, metrics, latents = {}, {}, []
@@ -540,13 +549,38 @@ def build_loss(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
     return QRLLoss(critics, actor, lc, bf16=m.get("bf16", False), compile=m.get("compile", False)).to(device)
 
 
+def cosine_factor(steps_done: int, total_steps: int) -> float:
+    """``½(1 + cos(π·t/T))``: 1 at the start, 0 at the end of training."""
+    return 0.5 * (1.0 + math.cos(math.pi * min(steps_done, total_steps) / total_steps))
+
+
 def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> Agent:
-    """QRL agent per docs/interfaces.md: per critic one AdamW (model) + one AdamW (λ_raw, ascent); one for the actor."""
+    """QRL agent per docs/interfaces.md: per critic one AdamW (model) + one AdamW (λ_raw, ascent); one for the actor.
+
+    ``optim.cosine_decay`` lists the lrs (``critic_lr``, ``lambda_lr``, ``actor_lr``) that decay as
+    :func:`cosine_factor` over ``train.steps`` (none in ``paper``: the published script's lrs are constant). The lr
+    lives in the optimizers' param groups, so a resumed run continues the schedule from its checkpoint.
+    """
     loss = build_loss(cfg, obs_dim, goal_dim, act_dim, device)
     lrs, wd = effective_lrs(cfg), cfg["optim"]["weight_decay"]
-    optimizers: list[torch.optim.Optimizer] = []
+    groups: dict[str, list[torch.optim.Optimizer]] = {"critic_lr": [], "lambda_lr": [], "actor_lr": []}
     for critic in loss.critics:
-        optimizers.append(torch.optim.AdamW(critic.model_parameters(), lr=lrs["critic_lr"], weight_decay=wd))
-        optimizers.append(torch.optim.AdamW([critic.raw_lagrange], lr=lrs["lambda_lr"], weight_decay=0.0))
-    optimizers.append(torch.optim.AdamW(loss.actor.parameters(), lr=lrs["actor_lr"], weight_decay=wd))
-    return Agent(loss_module=loss, optimizers=optimizers, policy=make_policy(loss.actor))
+        groups["critic_lr"].append(torch.optim.AdamW(critic.model_parameters(), lr=lrs["critic_lr"], weight_decay=wd))
+        groups["lambda_lr"].append(torch.optim.AdamW([critic.raw_lagrange], lr=lrs["lambda_lr"], weight_decay=0.0))
+    groups["actor_lr"].append(torch.optim.AdamW(loss.actor.parameters(), lr=lrs["actor_lr"], weight_decay=wd))
+    optimizers = [opt for pair in zip(groups["critic_lr"], groups["lambda_lr"]) for opt in pair] + groups["actor_lr"]
+    decayed = list(cfg["optim"].get("cosine_decay", []))
+    unknown = sorted(set(decayed) - set(groups))
+    if unknown:
+        raise ValueError(f"optim.cosine_decay: unknown lr(s) {unknown}; valid: {', '.join(groups)}")
+    on_step = None
+    if decayed:
+        total = int(cfg["train"]["steps"])
+
+        def on_step(steps_done: int) -> None:
+            factor = cosine_factor(steps_done, total)
+            for name in decayed:
+                for opt in groups[name]:
+                    for group in opt.param_groups:
+                        group["lr"] = lrs[name] * factor
+    return Agent(loss_module=loss, optimizers=optimizers, policy=make_policy(loss.actor), on_step=on_step)

@@ -324,6 +324,53 @@ def test_outputs_finite_and_optimizers_cover_every_parameter_once():
     assert all(g["weight_decay"] == 0.0 for o in agent.optimizers for g in o.param_groups)
 
 
+def test_actor_future_goals_adds_the_future_goal_term():
+    """``loss.actor_future_goals`` (the official ``add_goal_as_future_state``): the value term averages the pessimistic
+    distance over random goals and the batch's future goals, written out here step by step."""
+    torch.manual_seed(0)
+    agent = qrl.make_agent(_smoke_cfg(actor_future_goals=True), 4, 4, 2, "cpu")
+    for _ in range(5):  # move T away from the identity so the action matters
+        _step(agent, _batch())
+    loss, batch = agent.loss_module, _batch(seed=3)
+    s, s_next, g_future = batch["observation"], batch["next", "observation"], batch["goal"]
+    torch.manual_seed(7)
+    ours = loss(batch)["loss_actor"]
+    torch.manual_seed(7)
+    with torch.no_grad():
+        loc, scale = loss.actor(torch.cat([s, s]), torch.cat([s_next.roll(1, 0), g_future]))
+        action = torch.tanh(loc + scale * torch.randn_like(loc))
+        per_critic = []
+        for c in loss.critics:
+            z = c.encoder(s)
+            goals = c.projector(c.encoder(torch.cat([s_next.roll(1, 0), g_future])))
+            per_critic.append(c.iqe(c.projector(c.predict_next(torch.cat([z, z]), action)), goals))
+        expected = torch.stack(per_critic, -1).amax(-1).mean()
+    torch.testing.assert_close(ours, expected, rtol=1e-5, atol=1e-5)
+    loss.zero_grad(set_to_none=True)
+    loss(batch)["loss_actor"].backward()  # still only the actor learns from the actor term
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for c in loss.critics for p in c.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.actor.parameters())
+
+
+def test_cosine_decay_of_chosen_learning_rates():
+    cfg = _smoke_cfg()
+    cfg["train"]["steps"] = 10
+    cfg["optim"]["cosine_decay"] = ["actor_lr", "critic_lr"]
+    agent = qrl.make_agent(cfg, 4, 4, 2, "cpu")
+    lrs = qrl.effective_lrs(cfg)
+    critic_opt, lambda_opt, actor_opt = agent.optimizers[0], agent.optimizers[1], agent.optimizers[-1]
+    agent.on_step(5)
+    assert actor_opt.param_groups[0]["lr"] == pytest.approx(lrs["actor_lr"] * 0.5)
+    assert critic_opt.param_groups[0]["lr"] == pytest.approx(lrs["critic_lr"] * 0.5)
+    assert lambda_opt.param_groups[0]["lr"] == pytest.approx(lrs["lambda_lr"])  # not listed: constant
+    agent.on_step(10)
+    assert actor_opt.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-15)
+    assert qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu").on_step is None  # paper/smoke: constant lrs, no hook
+    cfg["optim"]["cosine_decay"] = ["actor"]
+    with pytest.raises(ValueError, match="unknown lr.*valid: critic_lr, lambda_lr, actor_lr"):
+        qrl.make_agent(cfg, 4, 4, 2, "cpu")
+
+
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="no CUDA device on this machine"))])
 def test_runs_on_device_and_bf16(device):

@@ -21,7 +21,9 @@ from bench.perf.common import gemm_peak_gflops, median_ms
 from bench.train import update
 
 # official quasimetric-rl @ 0a611a4 step times on this machine (measurements.md; 2 threads, quiet machine)
-OFFICIAL_MS = {"paper_b4096": 14_000.0, "paper_b256": 815.0, "reduced_b256": 120.0, "iqe_4096x2048": 728.0}
+# measurements.md's anchors for the official code on this machine (none was taken at the quick profile's size)
+OFFICIAL_MS = {"paper_b4096": 14_000.0, "paper_b256": 815.0, "reduced_b256": 120.0, "quick_b256": None,
+               "iqe_4096x2048": 728.0}
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -200,6 +202,8 @@ def run(quick: bool = False, device: str | torch.device = "cpu") -> list[dict]:
          dict(widths=1024, latent=256, comps=64, dims=32, actor=paper_actor, batch=256), reps, 2),
         ("reduced_b256", "reduced (widths 256, latent 64, IQE 16x32, actor 256x3), batch 256",
          dict(widths=256, latent=64, comps=16, dims=32, actor=[256] * 3, batch=256), reps * 2, 3),
+        ("quick_b256", "the quick profile (widths 128, latent 64, IQE 8x16, actor 256x3), batch 256",
+         dict(widths=128, latent=64, comps=8, dims=16, actor=[256] * 3, batch=256), reps * 2, 3),
     ]
     rows = [{"name": "GEMM 4096² fp32", "config": "peak reference", "achieved_gflops": peak},
             {"name": "GEMM 4096² bf16", "config": "peak reference", "achieved_gflops": peak_bf16}]
@@ -216,7 +220,8 @@ def run(quick: bool = False, device: str | torch.device = "cpu") -> list[dict]:
                          "median_ms": ms, "steps_per_s": 1e3 / ms, "gflop_per_step": flops / 1e9,
                          "achieved_gflops": flops / 1e9 / (ms * 1e-3),
                          "frac_fp32_peak": flops / 1e9 / (ms * 1e-3) / peak,
-                         "official_ms": OFFICIAL_MS[key], "speedup_vs_official": OFFICIAL_MS[key] / ms,
+                         "official_ms": OFFICIAL_MS[key],
+                         "speedup_vs_official": OFFICIAL_MS[key] / ms if OFFICIAL_MS[key] else None,
                          "speedup_vs_official_structure_same_run": base_ms / ms})
     rows += time_iqe(device, 3 if quick else 5)
     # the machine is shared: re-measure the peak at the end and normalise by the better of the two measurements
