@@ -1,0 +1,41 @@
+"""`bench perf` report writing: `--only` re-measures some groups and keeps the others, each labelled with its run."""
+from __future__ import annotations
+
+import json
+import types
+from argparse import Namespace
+
+import pytest
+
+import bench.perf as perf
+
+
+def _fake_groups(monkeypatch, values: dict[str, float], peak: float) -> None:
+    modules = {name: types.SimpleNamespace(run=lambda quick, v=v, n=name: [{"name": n, "median_ms": v}])
+               for name, v in values.items()}
+    monkeypatch.setattr(perf, "GROUPS", {name: name for name in ("alpha", "beta")})
+    monkeypatch.setattr(perf.importlib, "import_module", lambda name: modules[name])
+    monkeypatch.setattr(perf, "gemm_peak_gflops", lambda: peak)
+
+
+def test_only_updates_the_chosen_groups_and_keeps_the_rest(monkeypatch, tmp_path):
+    out = tmp_path / "perf.md"
+    _fake_groups(monkeypatch, {"alpha": 1.0, "beta": 2.0}, peak=100.0)
+    perf.main(Namespace(only=None, full=False, out=str(out)))
+    _fake_groups(monkeypatch, {"alpha": 5.0, "beta": 9.0}, peak=80.0)
+    perf.main(Namespace(only=["beta"], full=False, out=str(out)))
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert data["groups"]["alpha"][0]["median_ms"] == 1.0  # kept from the first run
+    assert data["groups"]["beta"][0]["median_ms"] == 9.0  # re-measured
+    assert data["meta"]["alpha"]["gemm_peak_gflops"] == 100.0 and data["meta"]["beta"]["gemm_peak_gflops"] == 80.0
+    text = out.read_text()
+    assert "## alpha" in text and "## beta" in text and "--only beta" in text
+    assert "**100 GFLOP/s**" in text and "**80 GFLOP/s**" in text
+    perf.main(Namespace(only=None, full=False, out=str(out)))  # a full run replaces everything
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert data["groups"]["beta"][0]["median_ms"] == 9.0 and data["meta"]["alpha"]["gemm_peak_gflops"] == 80.0
+
+
+def test_unknown_group_is_an_error_naming_the_valid_ones(tmp_path):
+    with pytest.raises(ValueError, match="unknown perf group.*valid: foundation, qrl, crl_msg, vip"):
+        perf.main(Namespace(only=["gpu"], full=False, out=str(tmp_path / "p.md")))
