@@ -100,14 +100,32 @@ medium     88.7 / 157.0 / 166.5        125.5 / 128.7 / 123.1      137.3 ± 14.2 
 large      2.2 / 5.7 / 9.9             119.3 / 133.7 / 119.8      94.6 ± 81.2 / 174.4 ± 0.7
 =========  ==========================  =========================  ==================================
 
-The critic is not the problem: in every run λ rose to ≈ 165–170 and the constraint was met (violation ≤ 0) from
-≈ 11k steps, d(s, random g) settled at ≈ 80 (umaze). The policy is: single-goal success swings between evaluation
-points (umaze seed 1: 50-episode curve −17 / 59 / −10 / −14 at 5k / 10k / 15k / 20k) and the actor's sampled actions
-stay wide (pre-tanh std ≈ 1.5, kept up by the BC term on the dataset's clipped ±1 actions), so at this budget the
-value term steers the deterministic action only weakly. With the previous quick actor (lr 3e-4 by the budget rule,
-BC 0.05) medium and large scored ≈ −5 / 22 (seed 0); the prototype's actor settings (lr 1e-3, BC 0.5) give the
-numbers above: QRL quick ties GCBC on medium single-goal, loses elsewhere, and does not yet show the value-method
-advantage on goals that must be held. Run wall time 770–920 s on one thread (two runs side by side).
+The dual and the critic's geometry converge: in every run λ rose to ≈ 165–170 and the constraint was met
+(violation ≤ 0) from ≈ 11k steps. With the previous quick actor (lr 3e-4 by the budget rule, BC 0.05) medium and large
+scored ≈ −5 / 22 (seed 0); the prototype's actor settings (lr 1e-3, BC 0.5) give the numbers above: QRL quick ties
+GCBC on medium single-goal, loses elsewhere, and does not yet show the value-method advantage on goals that must be
+held. Run wall time 770–920 s on one thread (two runs side by side).
+
+*Why single-goal fails at this budget (diagnosis, umaze seed 1, scripts and numbers in the issue-3 note).*
+(1) The critic's *position* geometry is right: along the top corridor d(s, g) with zero velocity grows monotonically
+with the geodesic (0 at the goal, 28 at the corridor's middle, 65 at its end, 130–200 in the bottom corridor), and it
+is directed: d(s, s') ≈ 1.1 vs d(s', s) ≈ 2.0 on dataset transitions, 23 vs 39–46 for states 20 steps apart.
+(2) Its *velocity* geometry is not: in the corridor's middle critic 0 gives d = 18.8 for vx = +3 (moving away from
+the goal) and 31.4 for vx = −3 (towards it); critic 1 is flat-to-inverted. The one-step greedy action over the
+*true* next states (MuJoCo, 5×5 action grid) agrees with the noise-free expert's direction only at mean cosine
+0.49–0.57 over 300 dataset states (0.23–0.59 through the latent dynamics), at 5k–20k steps and with critic lr 5e-4
+or 2e-3 alike. The deterministic policy follows the critic: it drives to the wrong end of the goal's corridor and
+pushes into the corner. (3) The actor is not the lever: the critic does not depend on the actor, so actor variants
+train against the identical critic, and none of them holds the goal at 20k steps: value goals that include future
+states (``loss.actor_future_goals``, the official code's online default) −17.3, cosine-decayed actor and critic lrs
+(``optim.cosine_decay``) 0.4 at 15k, baseline −12.3 (200 episodes). Evaluating with the sample mean of the
+tanh-Gaussian instead of ``tanh(μ)`` helps a BC-only actor (50 vs 19) but not the trained one (−2.6 vs −12.3); the
+official argmax-of-100-samples "mode" is no better (−14.2). (4) BC alone with this actor (clipped tanh-Gaussian,
+geometric future goals, 20k steps) scores 19 (tanh(μ)) where Gaussian GCBC scores 121: 36 % of the dataset's actions
+sit on the ±1 clip, the fitted pre-tanh std is ≈ 2.3, so the BC term is no GCBC-strength safety net. (5) Single-goal
+scores swing between checkpoints for every seed (seed 0: 77 at 10k, −14 at 15k, 109 at 20k; 50 episodes each) and for
+GCBC too (large seed 1: 128 → 2 → 2), so one final checkpoint per run is a noisy estimate for all methods.
+``loss.actor_future_goals`` and ``optim.cosine_decay`` stay available as config values; every profile leaves them off.
 
 *Budget-aware rule for λ and the actor.* Adam moves a parameter by about ``lr`` per step whatever the gradient's
 scale, so the distance ``λ_raw`` (and the actor's weights) can travel in a run is ``≈ lr · steps``. The published
