@@ -106,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     perf.add_argument("--only", action="append", help="benchmark group(s) to run")
     perf.add_argument("--full", action="store_true", help="include paper-scale configs (slow on CPU)")
     perf.add_argument("--out", default="results/perf.md")
+    perf.add_argument("--threads", type=int, default=1,
+                      help="torch threads (default 1: what each run of a sweep uses on this 2-core machine)")
     perf.set_defaults(func=_cmd_perf)
     return parser
 

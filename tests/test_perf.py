@@ -39,3 +39,17 @@ def test_only_updates_the_chosen_groups_and_keeps_the_rest(monkeypatch, tmp_path
 def test_unknown_group_is_an_error_naming_the_valid_ones(tmp_path):
     with pytest.raises(ValueError, match="unknown perf group.*valid: foundation, qrl, crl_msg, vip"):
         perf.main(Namespace(only=["gpu"], full=False, out=str(tmp_path / "p.md")))
+
+
+def test_threads_are_pinned_and_checked(monkeypatch, tmp_path):
+    import torch
+
+    _fake_groups(monkeypatch, {"alpha": 1.0, "beta": 2.0}, peak=100.0)
+    before = torch.get_num_threads()
+    try:
+        perf.main(Namespace(only=None, full=False, out=str(tmp_path / "p.md"), threads=1))
+        assert torch.get_num_threads() == 1 and "(1 torch threads)" in (tmp_path / "p.md").read_text()
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(ValueError, match="--threads must be >= 1"):
+        perf.main(Namespace(only=None, full=False, out=str(tmp_path / "p.md"), threads=0))
