@@ -56,6 +56,8 @@ The method, top to bottom as this file tells it
    ``k = 1 + Geometric(1−0.99)``): ``L_{BC} = 0.05 · (−log π(a_data | s, g_future))``. The log-density of a dataset
    action follows the official Acme-style clipped tanh-Gaussian: for ``|a| < 0.999`` the tanh-Gaussian density, beyond
    that the Gaussian tail mass divided by the clipped width ``1 − 0.999``. No entropy term on Maze2D.
+   Optional, off in every profile: ``loss.actor_future_goals`` also takes ``L_π`` over the goals ``g_future`` (the mean
+   over both goal sets; the official code's online default ``add_goal_as_future_state``).
    AdamW, lr 3e-5. Evaluation action: the deterministic sample of TorchRL's ``TanhNormal`` (``tanh(μ)``).
 
 Networks (Maze2D, paper): Linear–ReLU MLPs, xavier-uniform weights, zero biases, no normalisation:
