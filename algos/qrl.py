@@ -125,7 +125,8 @@ tanh-Gaussian instead of ``tanh(μ)`` helps a BC-only actor (50 vs 19) but not t
 official argmax-of-100-samples "mode" is no better (−14.2). On large every seed's single-goal score collapses
 between 15k and 20k (seeds 0/1/2: 20 / 114 / 77 → 2 / 6 / 10); with the actor lr cosine-decayed to 0 it still does
 (seed 2: 108 at 10k, 47 at 15k, 15 at 20k, while λ keeps rising 287 → 344 → 348), so the actor follows a critic
-that is still changing. (4) BC alone with this actor (clipped tanh-Gaussian,
+that is still changing; at 40k steps (λ flat at ≈ 350 from 20k) it keeps swinging (50-episode points 21 / 13 / 32 /
+15 / 21 / 3 / 48 / 2 every 5k; 6.8 at the end), so more steps alone do not fix it. (4) BC alone with this actor (clipped tanh-Gaussian,
 geometric future goals, 20k steps) scores 19 (tanh(μ)) where Gaussian GCBC scores 121: 36 % of the dataset's actions
 sit on the ±1 clip, the fitted pre-tanh std is ≈ 2.3, so the BC term is no GCBC-strength safety net. (5) Single-goal
 scores swing between checkpoints for every seed (seed 0: 77 at 10k, −14 at 15k, 109 at 20k; 50 episodes each) and for
