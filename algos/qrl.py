@@ -26,7 +26,8 @@ The method, top to bottom as this file tells it
    ``Σ_j (M_j − max(l_(j), M_(j−1)))`` so that ``d ≥ 0`` and ``d(u, u) = 0`` hold exactly in floating point.
    The gradient is written analytically: ``∂d_k/∂l`` is −1 at every start that opens a new piece, ``∂d_k/∂r``
    is +1 at the end that closes a piece (the running-max argmax); everything else is 0. On CPU rows are processed
-   in cache-sized chunks. Measured: ≈3.4× faster forward+backward than the endpoint-sort form at (4096, 2048).
+   in cache-sized chunks. Measured (results/perf.md, one thread): 2.4× (quiet machine) to 3.1× (under load) faster
+   forward+backward than the endpoint-sort form at (4096, 2048).
 2. **Critic** (×2, independent: own encoder, projector, IQE α, dynamics, λ and optimizers).
    ``z = f(s)``, ``z' = f(s')`` (one encoder call), ``d_θ(s, g) = IQE(h(f(s)), h(f(g)))`` with projector ``h``.
    Random goals are the batch's next-state latents rolled by one: ``g_i = s'_{i-1}``.
