@@ -588,12 +588,17 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
     """
     loss = build_loss(cfg, obs_dim, goal_dim, act_dim, device)
     lrs, wd = effective_lrs(cfg), cfg["optim"]["weight_decay"]
+    optimizers: list[torch.optim.Optimizer] = []
     groups: dict[str, list[torch.optim.Optimizer]] = {"critic_lr": [], "lambda_lr": [], "actor_lr": []}
+
+    def add(name: str, params, weight_decay: float) -> None:
+        optimizers.append(torch.optim.AdamW(params, lr=lrs[name], weight_decay=weight_decay))
+        groups[name].append(optimizers[-1])
+
     for critic in loss.critics:
-        groups["critic_lr"].append(torch.optim.AdamW(critic.model_parameters(), lr=lrs["critic_lr"], weight_decay=wd))
-        groups["lambda_lr"].append(torch.optim.AdamW([critic.raw_lagrange], lr=lrs["lambda_lr"], weight_decay=0.0))
-    groups["actor_lr"].append(torch.optim.AdamW(loss.actor.parameters(), lr=lrs["actor_lr"], weight_decay=wd))
-    optimizers = [opt for pair in zip(groups["critic_lr"], groups["lambda_lr"]) for opt in pair] + groups["actor_lr"]
+        add("critic_lr", critic.model_parameters(), wd)
+        add("lambda_lr", [critic.raw_lagrange], 0.0)
+    add("actor_lr", loss.actor.parameters(), wd)
     decayed = list(cfg["optim"].get("cosine_decay", []))
     unknown = sorted(set(decayed) - set(groups))
     if unknown:
@@ -602,6 +607,7 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
     if decayed:
         total = int(cfg["train"]["steps"])
 
+        # stateless (lr from the step count), unlike torch's LambdaLR whose epoch counter a checkpoint would not restore
         def on_step(steps_done: int) -> None:
             factor = cosine_factor(steps_done, total)
             for name in decayed:

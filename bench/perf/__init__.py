@@ -48,11 +48,11 @@ def main(args) -> int:
     unknown = [g for g in groups if g not in GROUPS]
     if unknown:
         raise ValueError(f"unknown perf group(s) {unknown}; valid: {', '.join(GROUPS)}")
-    threads = getattr(args, "threads", None)
-    if threads is not None:
-        if threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {threads}")
-        torch.set_num_threads(threads)
+    requested = getattr(args, "threads", None)
+    if requested is not None:
+        if requested < 1:
+            raise ValueError(f"--threads must be >= 1, got {requested}")
+        torch.set_num_threads(requested)
     out = Path(args.out)
     kept = {g: v for g, v in _load_previous(out.with_suffix(".json")).items() if g not in groups} if args.only else {}
     threads = torch.get_num_threads()
