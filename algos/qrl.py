@@ -34,6 +34,10 @@ The method, top to bottom as this file tells it
 
    - Global push (minimised):  :math:`L_{push} = \mathrm{mean}_i\ \mathrm{softplus}_\beta(o - d(z_i, z'_{i-1}))`,
      ``softplus_β(x) = log(1 + e^{βx}) / β``, Maze2D ``β = 0.01``, offset ``o = 500``.
+     Optional, off in every profile (``loss.push_near_goals = n``): the mean also runs over, for each ``i``, the ``n``
+     next-states ``s'_j`` (``j ≠ i``) of the batch nearest to ``s_i`` in input space. QRL's optimum does not move
+     (any pair distribution with the random pairs' support has the same maximiser, ``d*``), but pairs that are close
+     in input space and far apart in the maze (across a thin wall) get pushed far more often than under random pairing.
    - Local constraint with Lagrange multiplier ``λ = softplus(λ_raw)``, ``λ_raw⁽⁰⁾ = softplus⁻¹(0.01)``:
 
      .. math:: L_{λ} = λ \cdot \big(\mathrm{mean}_i\ \mathrm{relu}(d(z_i, z'_i) - c)^2 - ε^2\big),\quad c = 1,\ ε = 0.25.
@@ -132,7 +136,29 @@ geometric future goals, 20k steps) scores 19 (tanh(μ)) where Gaussian GCBC scor
 sit on the ±1 clip, the fitted pre-tanh std is ≈ 2.3, so the BC term is no GCBC-strength safety net. (5) Single-goal
 scores swing between checkpoints for every seed (seed 0: 77 at 10k, −14 at 15k, 109 at 20k; 50 episodes each) and for
 GCBC too (large seed 1: 128 → 2 → 2), so one final checkpoint per run is a noisy estimate for all methods.
-``loss.actor_future_goals`` and ``optim.cosine_decay`` stay available as config values; every profile leaves them off.
+(6) On large the *position* geometry has shortcuts through walls, and that is what the policy falls into. Probe
+(critic-only runs, large seed 0; cell centres at zero velocity, ``d`` = max over the two critics): Spearman with the
+cell-BFS geodesic over all 46·45 cell pairs is 0.92–0.94 throughout, but greedy descent over neighbouring cells reaches
+the goal for only 65–79 % of (start, goal) pairs, and for D4RL's evaluation goal from 4–26 of the 46 cells (2.5k…20k:
+26 26 4 8 4 8 26 26). The traps sit next to the goal across a wall: the cell above it (geodesic 4 cells) gets d = 50,
+below both its neighbours (75, 69); the cell three to its left across a wall (geodesic 7) gets 92. Rolled out at 20k,
+3 of 50 episodes reach the goal (those starting ≤ 18 steps away; they then hold it 98 % of the time); the other 47 stop
+against walls 2.5–4 units from it. Measured against that probe (at 7.5k–12.5k steps unless noted): a 256-wide critic
+(1.8× the cost) 0.70–0.77 and 25–26/46, no gain; 8 random goals per state (more random pairs) 0.76–0.80, no lasting
+gain; 64 random Fourier input features (σ = 2) worse (Spearman ≈ 0.8, descent 0.37–0.54); cosine-decayed critic and
+actor lrs (``optim.cosine_decay``) 10.6 at 20k in the rollout score, with BC on uniform future goals 7.8. The one
+that moves it is the near-pair push (``loss.push_near_goals = 16``): descent 0.81 / 0.84 / 0.835 at 7.5k / 10k /
+12.5k (baseline 0.77 / 0.74 / 0.72), the evaluation goal reached from 19 / 46 / 38 of 46 cells (baseline 4 / 8 / 4),
+Spearman 0.943–0.954; four near goals instead of 16 did not. But the better probe did not become a better policy: full
+quick runs with it on large (results/ablations/qrl_push_near_goals/, 500 episodes) score 31.6 / 2.2 single-goal on
+seeds 0 / 1 (recipe QRL 2.2 / 5.7, GCBC 151.7 / 1.7) and 113.7 / 127.5 multi-goal, at 2.3× the wall time (1,861–1,887
+s). So it stays an opt-in switch, off in every profile. What is left: greedy descent still fails for 16–19 % of cell
+pairs at 10k–12.5k steps, and one-step greedy action selection through the latent dynamics is more fragile than cell
+descent (velocity, diagnosis (2)); the next candidates are the eval-time action (sample mean vs ``tanh(μ)``, (3)) and
+a critic trained to a converged geometry (paper widths, a GPU) before the actor.
+``loss.actor_future_goals``, ``optim.cosine_decay`` and ``loss.push_near_goals`` stay available as opt-in switches
+(``OPTIONAL_CONFIG``, settable from the command line); every profile leaves them off and out, so existing records keep
+their config hash.
 
 *Budget-aware rule for λ and the actor.* Adam moves a parameter by about ``lr`` per step whatever the gradient's
 scale, so the distance ``λ_raw`` (and the actor's weights) can travel in a run is ``≈ lr · steps``. The published
@@ -435,11 +461,25 @@ class QRLLoss(LossModule):
         self.bc_weight = float(loss_cfg["bc_weight"])
         self.bc_clip = float(loss_cfg.get("bc_clip", 0.999))
         self.actor_future_goals = bool(loss_cfg.get("actor_future_goals", False))
+        self.push_goals_per_state = int(loss_cfg.get("push_goals_per_state", 1))
+        self.push_near_goals = int(loss_cfg.get("push_near_goals", 0))
+        if self.push_goals_per_state < 1:
+            raise ValueError(f"loss.push_goals_per_state must be an integer >= 1, got {self.push_goals_per_state}")
         self.bf16 = bf16
         self._terms = torch.compile(self._compute_terms) if compile else self._compute_terms
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
+
+    @torch.no_grad()
+    def _near_goal_indices(self, s, s_next) -> list[torch.Tensor]:
+        """For each source i, the batch's next-states s'_j (j ≠ i) nearest to s_i in input space, as
+        ``push_near_goals`` index vectors (nearest first); none when the option is off."""
+        if not self.push_near_goals:
+            return []
+        gap = torch.cdist(s.float(), s_next.float())
+        gap.fill_diagonal_(float("inf"))
+        return list(gap.topk(self.push_near_goals, dim=1, largest=False).indices.T)
 
     # -- one critic's three terms ----------------------------------------------------------------------------------
     def _critic_terms(self, critic: QuasimetricCritic, s, s_next, a):
@@ -449,9 +489,12 @@ class QRLLoss(LossModule):
         p, p_next, p_pred = critic.projector(torch.cat([z, z_next, z_pred], 0)).split(B, 0)
         # random-goal and local distances share the source p (one sort of its interval starts); the two dynamics
         # directions run as one batched call
-        d_rand, d_local = critic.iqe.from_source(p, [p_next.roll(1, 0), p_next])
+        # push goals: the random goals g_i = s'_{i-1}; with ``push_near_goals`` also the input-space nearest ones
+        goals = [p_next.roll(1, 0)] + [p_next[j] for j in self._near_goal_indices(s, s_next)]
+        *d_push, d_local = critic.iqe.from_source(p, goals + [p_next])
+        d_rand = d_push[0]
         d_pf, d_pb = critic.iqe(torch.cat([p_pred, p_next], 0), torch.cat([p_next, p_pred], 0)).split(B, 0)
-        push = F.softplus(self.offset - d_rand, beta=self.beta).mean()
+        push = F.softplus(self.offset - torch.cat(d_push), beta=self.beta).mean()
         sq_dev = (d_local - self.step_cost).relu().square().mean()
         violation = sq_dev - self.epsilon**2
         lam = critic.lagrange_multiplier()
@@ -519,6 +562,10 @@ class QRLLoss(LossModule):
 # ----------------------------------------------------------------------------------------------------------------------
 
 _PAPER_STEPS = 200_000
+
+# Opt-in switches, off (the value shown) in every profile and absent from them, so that records of runs without them
+# keep their config hash; set from the command line, e.g. ``python -m bench run qrl large loss.push_near_goals=16``.
+OPTIONAL_CONFIG = {"loss.actor_future_goals": False, "loss.push_near_goals": 0, "optim.cosine_decay": []}
 
 PROFILES: dict[str, dict] = {
     "paper": {

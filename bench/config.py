@@ -63,6 +63,15 @@ def parse_value(text: str) -> Any:
 _OPEN_KEYS = {("sampler", "goals")}
 
 
+def optional_keys(algo: str | None) -> dict:
+    """An algorithm module's ``OPTIONAL_CONFIG``: dotted keys that may be set from the command line although no
+    profile lists them (their documented off value is what the module uses when they are absent)."""
+    if not algo:
+        return {}
+    module, _ = algos.get(algo)
+    return getattr(module, "OPTIONAL_CONFIG", {})
+
+
 def apply_override(cfg: dict, assignment: str) -> None:
     if "=" not in assignment:
         raise ValueError(f"override {assignment!r} must look like key.sub=value")
@@ -78,9 +87,13 @@ def apply_override(cfg: dict, assignment: str) -> None:
         if not isinstance(node, dict):
             raise KeyError(f"unknown config key {dotted!r}: {'.'.join(path[:depth + 1])} is a value, not a section")
     last = path[-1]
-    if last not in node and tuple(path[:-1]) not in _OPEN_KEYS:
+    if last not in node and dotted.strip() in optional_keys(cfg.get("algo")):
+        pass  # an opt-in switch the profiles leave out (so records without it keep their config hash)
+    elif last not in node and tuple(path[:-1]) not in _OPEN_KEYS:
         where = ".".join(path[:-1]) or "<top>"
-        raise KeyError(f"unknown config key {dotted!r}: {last!r} is not in {where}; valid: {', '.join(sorted(node))}")
+        opt_in = [k.rsplit(".", 1)[-1] for k in optional_keys(cfg.get("algo")) if k.rsplit(".", 1)[0] == where]
+        raise KeyError(f"unknown config key {dotted!r}: {last!r} is not in {where}; valid: "
+                       f"{', '.join(sorted(node) + sorted(opt_in))}")
     node[last] = parse_value(text)
 
 

@@ -352,6 +352,48 @@ def test_actor_future_goals_adds_the_future_goal_term():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.actor.parameters())
 
 
+def test_push_near_goals_adds_the_input_space_nearest_pairs():
+    """``loss.push_near_goals = n``: the push averages softplus_β(o − d) over the random pairs (s_i, s'_{i−1}) and, for
+    each i, the n next-states s'_j (j ≠ i) nearest to s_i in input space — found here by a brute-force search."""
+    torch.manual_seed(0)
+    n = 3
+    agent = qrl.make_agent(_smoke_cfg(push_near_goals=n), 4, 4, 2, "cpu")
+    loss, batch = agent.loss_module, _batch(b=16, seed=2)
+    s, s_next = batch["observation"], batch["next", "observation"]
+    out = loss(batch)
+    with torch.no_grad():
+        for k, c in enumerate(loss.critics):
+            pairs = [(i, (i - 1) % 16) for i in range(16)]
+            for i in range(16):
+                gaps = sorted((float((s[i] - s_next[j]).norm()), j) for j in range(16) if j != i)
+                pairs += [(i, j) for _, j in gaps[:n]]
+            d = torch.stack([c.distance(s[i], s_next[j]) for i, j in pairs])
+            expected = torch.nn.functional.softplus(loss.offset - d, beta=loss.beta).mean()
+            torch.testing.assert_close(out[f"loss_critic{k}_push"], expected, rtol=1e-5, atol=1e-5)
+    off = qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu").loss_module
+    assert off.push_near_goals == 0 and off._near_goal_indices(s, s_next) == []  # the recipe: random pairs only
+
+
+def test_opt_in_switches_are_settable_but_absent_from_every_profile():
+    """``OPTIONAL_CONFIG`` keys can be set from the command line; no profile lists them, so a run without them keeps
+    the config hash its record was written with; a misspelt key still fails and names the valid ones."""
+    from bench import config
+    from bench.records import config_hash
+
+    for dotted in qrl.OPTIONAL_CONFIG:
+        section, key = dotted.split(".")
+        assert all(key not in prof[section] for prof in qrl.PROFILES.values())
+    plain = config.resolve("qrl", "umaze", "quick", 0)
+    assert config_hash(plain) == config_hash(config.resolve("qrl", "umaze", "quick", 0, []))
+    cfg = config.resolve("qrl", "umaze", "quick", 0, ["loss.push_near_goals=16", 'optim.cosine_decay=["actor_lr"]'])
+    assert cfg["loss"]["push_near_goals"] == 16 and cfg["optim"]["cosine_decay"] == ["actor_lr"]
+    assert config_hash(cfg) != config_hash(plain)
+    with pytest.raises(KeyError, match="valid: .*push_near_goals"):
+        config.resolve("qrl", "umaze", "quick", 0, ["loss.push_near=16"])
+    with pytest.raises(KeyError, match="'loss' is not in <top>"):
+        config.resolve("gcbc", "umaze", "quick", 0, ["loss.push_near_goals=16"])  # QRL's switches only
+
+
 def test_cosine_decay_of_chosen_learning_rates():
     cfg = _smoke_cfg()
     cfg["train"]["steps"] = 10

@@ -223,6 +223,15 @@ def run(quick: bool = False, device: str | torch.device = "cpu") -> list[dict]:
                          "official_ms": OFFICIAL_MS[key],
                          "speedup_vs_official": OFFICIAL_MS[key] / ms if OFFICIAL_MS[key] else None,
                          "speedup_vs_official_structure_same_run": base_ms / ms})
+    # the opt-in near-pair push (loss.push_near_goals) at the quick size: its cost over the plain quick update
+    quick_kw = configs[-1][2]
+    plain_ms = time_update(_config(bf16=False, **quick_kw), device, reps * 2, 3)
+    near_cfg = _config(bf16=False, **quick_kw)
+    near_cfg["loss"]["push_near_goals"] = 16
+    near_ms = time_update(near_cfg, device, reps * 2, 3)
+    rows.append({"name": "QRL update fp32, loss.push_near_goals=16 (opt-in)", "config": configs[-1][1],
+                 "median_ms": near_ms, "steps_per_s": 1e3 / near_ms,
+                 "cost_vs_plain_same_run": near_ms / plain_ms})
     rows += time_iqe(device, 3 if quick else 5)
     # the machine is shared: re-measure the peak at the end and normalise by the better of the two measurements
     peak_end = gemm_peak_gflops(device)
