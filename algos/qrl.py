@@ -171,6 +171,11 @@ it follows command-line overrides of the step count. The critic lr is not scaled
 untested here); it takes the value measurements.md's prototype trained with at 20k steps.
 ``smoke`` (widths 32, latent 16, IQE 4×8, batch 64, 30 steps) is not meant to learn and applies no scaling.
 
+*Precision.* ``model.bf16`` (autocast; the IQE stays float32) is off in every profile. Its speed depends on the CPU:
+on a Xeon with AMX-BF16 (2026-12-15, results/perf.md) the paper-config update took 5.3 s against 12.4 s in fp32
+(2.3×; 1.5× at paper widths with batch 256, 1.1× at the quick size); on the earlier machine without AMX it was 0.5–0.9×
+fp32. Whether bf16 changes what QRL learns is not measured yet, so it is not switched on.
+
 Other implementation choices (all profiles): projections ``h(z), h(z'), h(ẑ')`` are computed once per critic and
 reused by the push, constraint, dynamics and actor terms (the official code re-projects for each term; values are
 identical); the random-goal and local distances share one sort of ``h(z)``'s interval starts and the two dynamics
