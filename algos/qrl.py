@@ -174,7 +174,12 @@ untested here); it takes the value measurements.md's prototype trained with at 2
 *Precision.* ``model.bf16`` (autocast; the IQE stays float32) is off in every profile. Its speed depends on the CPU:
 on a Xeon with AMX-BF16 (2026-12-15, results/perf.md) the paper-config update took 5.3 s against 12.4 s in fp32
 (2.3×; 1.5× at paper widths with batch 256, 1.1× at the quick size); on the earlier machine without AMX it was 0.5–0.9×
-fp32. Whether bf16 changes what QRL learns is not measured yet, so it is not switched on.
+fp32. It is not safe to switch on as it stands: a critic-only run on large (seed 0, quick sizes) with ``model.bf16``
+reached Spearman 0.75 against the cell geodesic and greedy-descent success 0.34–0.38 at 2.5k–7.5k steps, where fp32
+reached 0.92–0.93 and 0.65–0.77; its local distances sat at exactly zero violation (all ≤ 1) while the push stalled.
+A likely cause: the projector's outputs reach the float32 IQE already rounded to bf16 (8 significant bits). On a trained
+fp32 critic (large, 20k) the coordinates have median |p| 9.4 but reach 197 (p99) and 315, where bf16's rounding error
+reaches 1.0, the size of the unit step the constraint measures.
 
 Other implementation choices (all profiles): projections ``h(z), h(z'), h(ẑ')`` are computed once per critic and
 reused by the push, constraint, dynamics and actor terms (the official code re-projects for each term; values are
