@@ -152,7 +152,10 @@ that moves it is the near-pair push (``loss.push_near_goals = 16``): descent 0.8
 Spearman 0.943–0.954; four near goals instead of 16 did not. But the better probe did not become a better policy: full
 quick runs with it on large (results/ablations/qrl_push_near_goals/, 500 episodes) score 31.6 / 2.2 single-goal on
 seeds 0 / 1 (recipe QRL 2.2 / 5.7, GCBC 151.7 / 1.7) and 113.7 / 127.5 multi-goal, at 2.3× the wall time (1,861–1,887
-s). So it stays an opt-in switch, off in every profile. What is left: greedy descent still fails for 16–19 % of cell
+s). So it stays an opt-in switch, off in every profile. The policy's failures track the critic's remaining traps
+exactly: with the switch at a 10k-step budget (seed 0, 22.0 single-goal over 200 episodes) greedy cell descent reaches
+the evaluation goal from 37 of 46 cells with local minima left at cells (3, 8), (1, 6), (7, 1), and 10 of 50
+rolled-out episodes end in the (3, 8) trap, 3 more against the wall above the goal. What is left: greedy descent still fails for 16–19 % of cell
 pairs at 10k–12.5k steps, and one-step greedy action selection through the latent dynamics is more fragile than cell
 descent (velocity, diagnosis (2)); the next candidates are the eval-time action (sample mean vs ``tanh(μ)``, (3)) and
 a critic trained to a converged geometry (paper widths, a GPU) before the actor.
