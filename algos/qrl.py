@@ -474,10 +474,7 @@ class QRLLoss(LossModule):
         self.bc_weight = float(loss_cfg["bc_weight"])
         self.bc_clip = float(loss_cfg.get("bc_clip", 0.999))
         self.actor_future_goals = bool(loss_cfg.get("actor_future_goals", False))
-        self.push_goals_per_state = int(loss_cfg.get("push_goals_per_state", 1))
         self.push_near_goals = int(loss_cfg.get("push_near_goals", 0))
-        if self.push_goals_per_state < 1:
-            raise ValueError(f"loss.push_goals_per_state must be an integer >= 1, got {self.push_goals_per_state}")
         self.bf16 = bf16
         self._terms = torch.compile(self._compute_terms) if compile else self._compute_terms
 
@@ -495,7 +492,8 @@ class QRLLoss(LossModule):
         return list(gap.topk(self.push_near_goals, dim=1, largest=False).indices.T)
 
     # -- one critic's three terms ----------------------------------------------------------------------------------
-    def _critic_terms(self, critic: QuasimetricCritic, s, s_next, a):
+    def _critic_terms(self, critic: QuasimetricCritic, s, s_next, a, near=None):
+        """``near``: :meth:`_near_goal_indices` of this batch (computed here when not given; shared by the critics)."""
         B = s.shape[0]
         z, z_next = critic.encoder(torch.cat([s, s_next], 0)).split(B, 0)
         z_pred = critic.predict_next(z, a)
@@ -503,7 +501,8 @@ class QRLLoss(LossModule):
         # random-goal and local distances share the source p (one sort of its interval starts); the two dynamics
         # directions run as one batched call
         # push goals: the random goals g_i = s'_{i-1}; with ``push_near_goals`` also the input-space nearest ones
-        goals = [p_next.roll(1, 0)] + [p_next[j] for j in self._near_goal_indices(s, s_next)]
+        near = self._near_goal_indices(s, s_next) if near is None else near
+        goals = [p_next.roll(1, 0)] + [p_next[j] for j in near]
         *d_push, d_local = critic.iqe.from_source(p, goals + [p_next])
         d_rand = d_push[0]
         d_pf, d_pb = critic.iqe(torch.cat([p_pred, p_next], 0), torch.cat([p_next, p_pred], 0)).split(B, 0)
@@ -548,8 +547,9 @@ class QRLLoss(LossModule):
     def _compute_terms(self, s, s_next, a, g_future):
         losses, metrics, latents = {}, {}, []
         with torch.autocast(s.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            near = self._near_goal_indices(s, s_next)
             for k, critic in enumerate(self.critics):
-                (push, constraint, dynamics), lat, m = self._critic_terms(critic, s, s_next, a)
+                (push, constraint, dynamics), lat, m = self._critic_terms(critic, s, s_next, a, near)
                 losses[f"loss_critic{k}_push"] = push
                 losses[f"loss_critic{k}_constraint"] = constraint
                 losses[f"loss_critic{k}_dynamics"] = dynamics
@@ -577,7 +577,8 @@ class QRLLoss(LossModule):
 _PAPER_STEPS = 200_000
 
 # Opt-in switches, off (the value shown) in every profile and absent from them, so that records of runs without them
-# keep their config hash; set from the command line, e.g. ``python -m bench run qrl large loss.push_near_goals=16``.
+# keep their config hash; set from the command line, e.g.
+# ``python -m bench train --algo qrl --maze large --profile quick --set loss.push_near_goals=16``.
 OPTIONAL_CONFIG = {"loss.actor_future_goals": False, "loss.push_near_goals": 0, "optim.cosine_decay": []}
 
 PROFILES: dict[str, dict] = {

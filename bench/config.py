@@ -86,14 +86,12 @@ def apply_override(cfg: dict, assignment: str) -> None:
         node = node[key]
         if not isinstance(node, dict):
             raise KeyError(f"unknown config key {dotted!r}: {'.'.join(path[:depth + 1])} is a value, not a section")
-    last = path[-1]
-    if last not in node and dotted.strip() in optional_keys(cfg.get("algo")):
-        pass  # an opt-in switch the profiles leave out (so records without it keep their config hash)
-    elif last not in node and tuple(path[:-1]) not in _OPEN_KEYS:
-        where = ".".join(path[:-1]) or "<top>"
-        opt_in = [k.rsplit(".", 1)[-1] for k in optional_keys(cfg.get("algo")) if k.rsplit(".", 1)[0] == where]
+    last, where = path[-1], ".".join(path[:-1]) or "<top>"
+    # opt-in switches (OPTIONAL_CONFIG) are accepted although no profile lists them
+    opt_in = sorted(k.rsplit(".", 1)[-1] for k in optional_keys(cfg.get("algo")) if k.rsplit(".", 1)[0] == where)
+    if last not in node and last not in opt_in and tuple(path[:-1]) not in _OPEN_KEYS:
         raise KeyError(f"unknown config key {dotted!r}: {last!r} is not in {where}; valid: "
-                       f"{', '.join(sorted(node) + sorted(opt_in))}")
+                       f"{', '.join(sorted(node) + opt_in)}")
     node[last] = parse_value(text)
 
 

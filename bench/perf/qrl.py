@@ -68,7 +68,7 @@ class OfficialStructureLoss(qrl.QRLLoss):
         comps = iqe_endpoint_sort(px.float(), py.float(), critic.iqe.dim_per_component)
         return critic.iqe.reduce(comps)
 
-    def _critic_terms(self, critic, s, s_next, a):
+    def _critic_terms(self, critic, s, s_next, a, near=None):  # ``near``: unused, the recipe pushes random pairs only
         z, z_next = critic.encoder(s), critic.encoder(s_next)
         d_rand = self._qm(critic, z, z_next.roll(1, 0))
         push = torch.nn.functional.softplus(self.offset - d_rand, beta=self.beta).mean()
@@ -207,6 +207,7 @@ def run(quick: bool = False, device: str | torch.device = "cpu") -> list[dict]:
     ]
     rows = [{"name": "GEMM 4096² fp32", "config": "peak reference", "achieved_gflops": peak},
             {"name": "GEMM 4096² bf16", "config": "peak reference", "achieved_gflops": peak_bf16}]
+    fp32_ms = {}
     for key, desc, kw, r, warm in configs:
         cfg = _config(bf16=False, **kw)
         base_ms = time_update(cfg, device, r, warm, official_structure=True)
@@ -215,6 +216,8 @@ def run(quick: bool = False, device: str | torch.device = "cpu") -> list[dict]:
         for bf16 in (False, True):
             cfg = _config(bf16=bf16, **kw)
             ms = time_update(cfg, device, r, warm)
+            if not bf16:
+                fp32_ms[key] = ms
             flops = update_flops(cfg["model"], kw["batch"])
             rows.append({"name": f"QRL update {'bf16 autocast' if bf16 else 'fp32'}", "config": desc,
                          "median_ms": ms, "steps_per_s": 1e3 / ms, "gflop_per_step": flops / 1e9,
@@ -223,15 +226,13 @@ def run(quick: bool = False, device: str | torch.device = "cpu") -> list[dict]:
                          "official_ms": OFFICIAL_MS[key],
                          "speedup_vs_official": OFFICIAL_MS[key] / ms if OFFICIAL_MS[key] else None,
                          "speedup_vs_official_structure_same_run": base_ms / ms})
-    # the opt-in near-pair push (loss.push_near_goals) at the quick size: its cost over the plain quick update
-    quick_kw = configs[-1][2]
-    plain_ms = time_update(_config(bf16=False, **quick_kw), device, reps * 2, 3)
-    near_cfg = _config(bf16=False, **quick_kw)
+    # the opt-in near-pair push (loss.push_near_goals) at the quick size: its cost over the plain quick update above
+    key, desc, kw, r, warm = configs[-1]
+    near_cfg = _config(bf16=False, **kw)
     near_cfg["loss"]["push_near_goals"] = 16
-    near_ms = time_update(near_cfg, device, reps * 2, 3)
-    rows.append({"name": "QRL update fp32, loss.push_near_goals=16 (opt-in)", "config": configs[-1][1],
-                 "median_ms": near_ms, "steps_per_s": 1e3 / near_ms,
-                 "cost_vs_plain_same_run": near_ms / plain_ms})
+    near_ms = time_update(near_cfg, device, r, warm)
+    rows.append({"name": "QRL update fp32, loss.push_near_goals=16 (opt-in)", "config": desc,
+                 "median_ms": near_ms, "steps_per_s": 1e3 / near_ms, "cost_vs_plain_same_run": near_ms / fp32_ms[key]})
     rows += time_iqe(device, 3 if quick else 5)
     # the machine is shared: re-measure the peak at the end and normalise by the better of the two measurements
     peak_end = gemm_peak_gflops(device)
