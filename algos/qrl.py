@@ -25,9 +25,13 @@ The method, top to bottom as this file tells it
    (extent minus gaps), evaluated as the sum of the exactly non-negative pieces
    ``Σ_j (M_j − max(l_(j), M_(j−1)))`` so that ``d ≥ 0`` and ``d(u, u) = 0`` hold exactly in floating point.
    The gradient is written analytically: ``∂d_k/∂l`` is −1 at every start that opens a new piece, ``∂d_k/∂r``
-   is +1 at the end that closes a piece (the running-max argmax); everything else is 0. On CPU rows are processed
-   in cache-sized chunks. Measured (results/perf.md, one thread): 2.4× (quiet machine) to 3.1× (under load) faster
-   forward+backward than the endpoint-sort form at (4096, 2048).
+   is +1 at the end that closes a piece (the running-max argmax); everything else is 0. On CPU, float32 inputs go to
+   a C kernel (``algos/iqe_kernel.c`` via :mod:`algos.iqe_native`: one pass per row, an insertion sort of the D
+   starts shared by all partners, the running max, and the gradient coefficients stored as int8 for the backward);
+   other inputs, and machines without a C compiler, use the torch form (:class:`_IntervalUnionLength`, rows in
+   cache-sized chunks). Both equal a brute-force union sweep in the tests. Measured (results/perf.md, one thread,
+   same run, 2026-12-15) forward+backward at (4096, 2048), 64×32: C kernel 161 ms, torch form 392 ms, the
+   endpoint-sort form the official code uses 1,318 ms (8.2× and 3.4×).
 2. **Critic** (×2, independent: own encoder, projector, IQE α, dynamics, λ and optimizers).
    ``z = f(s)``, ``z' = f(s')`` (one encoder call), ``d_θ(s, g) = IQE(h(f(s)), h(f(g)))`` with projector ``h``.
    Random goals are the batch's next-state latents rolled by one: ``g_i = s'_{i-1}``.
@@ -152,7 +156,7 @@ that moves it is the near-pair push (``loss.push_near_goals = 16``): descent 0.8
 Spearman 0.943–0.954; four near goals instead of 16 did not. But the better probe did not become a better policy: full
 quick runs with it on large (results/ablations/qrl_push_near_goals/, 500 episodes) score 31.6 / 2.2 single-goal on
 seeds 0 / 1 (recipe QRL 2.2 / 5.7, GCBC 151.7 / 1.7) and 113.7 / 127.5 multi-goal, at 2.3× the wall time (1,861–1,887
-s). So it stays an opt-in switch, off in every profile. The policy's failures track the critic's remaining traps
+s, torch-form IQE; with the C kernel its update costs 1.33× the plain one, results/perf.md). So it stays an opt-in switch, off in every profile. The policy's failures track the critic's remaining traps
 exactly: with the switch at a 10k-step budget (seed 0, 22.0 single-goal over 200 episodes) greedy cell descent reaches
 the evaluation goal from 37 of 46 cells with local minima left at cells (3, 8), (1, 6), (7, 1), and 10 of 50
 rolled-out episodes end in the (3, 8) trap, 3 more against the wall above the goal. What is left: greedy descent still fails for 16–19 % of cell
@@ -175,8 +179,8 @@ untested here); it takes the value measurements.md's prototype trained with at 2
 ``smoke`` (widths 32, latent 16, IQE 4×8, batch 64, 30 steps) is not meant to learn and applies no scaling.
 
 *Precision.* ``model.bf16`` (autocast; the IQE stays float32) is off in every profile. Its speed depends on the CPU:
-on a Xeon with AMX-BF16 (2026-12-15, results/perf.md) the paper-config update took 5.3 s against 12.4 s in fp32
-(2.3×; 1.5× at paper widths with batch 256, 1.1× at the quick size); on the earlier machine without AMX it was 0.5–0.9×
+on a Xeon with AMX-BF16 (2026-12-15, results/perf.md) the paper-config update took 4.7 s against 11.5 s in fp32
+(2.5×; 2.1× at paper widths with batch 256, 1.2× at the quick size); on the earlier machine without AMX it was 0.5–0.9×
 fp32. It is not safe to switch on as it stands: a critic-only run on large (seed 0, quick sizes) with ``model.bf16``
 reached Spearman 0.75 against the cell geodesic and greedy-descent success 0.34–0.38 at 2.5k–7.5k steps, where fp32
 reached 0.92–0.93 and 0.65–0.77; its local distances sat at exactly zero violation (all ≤ 1) while the push stalled.
@@ -207,6 +211,7 @@ from torch.func import functional_call
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import LossModule
 
+from algos import iqe_native
 from bench.agent import Agent
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -283,13 +288,21 @@ class _IntervalUnionLength(torch.autograd.Function):
         return grad_x, grad_y
 
 
+def interval_union_length(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``|∪_j [x_j, max(x_j, y_j)]|``, ``x`` ``[R, D]``, ``y`` ``[G, R, D]`` → ``[G, R]``: the C kernel
+    (:mod:`algos.iqe_native`) for float32 CPU tensors when it is available, else :class:`_IntervalUnionLength`."""
+    if iqe_native.supports(x):
+        return iqe_native.NativeIntervalUnionLength.apply(x, y)
+    return _IntervalUnionLength.apply(x, y)
+
+
 def iqe_components(x: torch.Tensor, y: torch.Tensor, dim_per_component: int) -> torch.Tensor:
     """IQE components ``d_k(x, y)``: ``x, y`` broadcastable ``[..., K·D]`` → ``[..., K]`` (computed in float32)."""
     x, y = torch.broadcast_tensors(x.float(), y.float())
     batch_shape, K = x.shape[:-1], x.shape[-1] // dim_per_component
     x = x.reshape(-1, dim_per_component).contiguous()
     y = y.reshape(1, -1, dim_per_component).contiguous()
-    return _IntervalUnionLength.apply(x, y).reshape(*batch_shape, K)
+    return interval_union_length(x, y).reshape(*batch_shape, K)
 
 
 def iqe_components_shared(x: torch.Tensor, ys: Sequence[torch.Tensor], dim_per_component: int) -> list[torch.Tensor]:
@@ -297,7 +310,7 @@ def iqe_components_shared(x: torch.Tensor, ys: Sequence[torch.Tensor], dim_per_c
     N, K = x.shape[0], x.shape[-1] // dim_per_component
     xr = x.float().reshape(-1, dim_per_component).contiguous()
     yr = torch.stack([y.float() for y in ys]).reshape(len(ys), -1, dim_per_component)
-    return list(_IntervalUnionLength.apply(xr, yr).reshape(len(ys), N, K).unbind(0))
+    return list(interval_union_length(xr, yr).reshape(len(ys), N, K).unbind(0))
 
 
 class IQE(nn.Module):

@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TanhNormal
 
-from algos import qrl
+from algos import iqe_native, qrl
 from bench.train import update
 
 
@@ -44,9 +44,17 @@ def iqe_bruteforce(x: np.ndarray, y: np.ndarray, dims: int) -> np.ndarray:
     return np.array([[union_length_bruteforce(xr[i, j], yr[i, j]) for j in range(k)] for i in range(n)])
 
 
+@pytest.fixture(params=["torch", "native"])
+def iqe_impl(request, monkeypatch):
+    """Runs a test with each CPU implementation of the interval-union length: the torch form and the C kernel
+    (``native`` fails the test if the kernel cannot be built)."""
+    monkeypatch.setenv("GCRL_IQE_KERNEL", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("kind", ["gaussian", "integer_ties"])
 @pytest.mark.parametrize("rows_per_chunk", [8192, 5])  # 5: exercises the CPU chunk loop with a ragged last chunk
-def test_iqe_components_equal_bruteforce_union_of_intervals(kind, rows_per_chunk, monkeypatch):
+def test_iqe_components_equal_bruteforce_union_of_intervals(kind, rows_per_chunk, iqe_impl, monkeypatch):
     monkeypatch.setattr(qrl, "_ROWS_PER_CHUNK", rows_per_chunk)
     g = torch.Generator().manual_seed(1)
     if kind == "gaussian":
@@ -78,7 +86,7 @@ def test_iqe_custom_backward_passes_gradcheck():
     assert torch.autograd.gradcheck(qrl._IntervalUnionLength.apply, (x, y1), eps=1e-6, atol=1e-5)
 
 
-def test_iqe_gradient_equals_autograd_of_plain_formula():
+def test_iqe_gradient_equals_autograd_of_plain_formula(iqe_impl):
     """The analytic backward against autograd through a plain sort + cummax formulation of the same value."""
     g = torch.Generator().manual_seed(4)
     x = torch.randn(64, 128, generator=g, requires_grad=True)
@@ -93,6 +101,53 @@ def test_iqe_gradient_equals_autograd_of_plain_formula():
     torch.testing.assert_close(ours, plain)
     torch.testing.assert_close(gx, px)
     torch.testing.assert_close(gy, py)
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_iqe_c_kernel_equals_torch_form_values_and_gradients(threads, monkeypatch):
+    """The C kernel against the torch form on several partners sharing one sort, also with rows split over
+    threads (ragged split); ties are absent, so the (sub)gradients are unique and must agree exactly."""
+    monkeypatch.setattr(iqe_native, "_ROWS_PER_THREAD_MIN", 10)
+    monkeypatch.setenv("GCRL_IQE_KERNEL", "native")
+    g = torch.Generator().manual_seed(6)
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for rows, dims, partners in [(257, 8, 1), (101, 16, 3), (64, 64, 2)]:
+            x = torch.randn(rows, dims, generator=g, requires_grad=True)
+            y = torch.randn(partners, rows, dims, generator=g, requires_grad=True)
+            w = torch.randn(partners, rows, generator=g)
+            native = iqe_native.NativeIntervalUnionLength.apply(x, y)
+            reference = qrl._IntervalUnionLength.apply(x, y)
+            grads_native = torch.autograd.grad((native * w).sum(), [x, y])
+            grads_reference = torch.autograd.grad((reference * w).sum(), [x, y])
+            torch.testing.assert_close(native, reference, rtol=0, atol=2e-6)
+            for a, b in zip(grads_native, grads_reference):
+                torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+            assert (native >= 0).all()
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def test_iqe_kernel_selection_and_fallback(tmp_path, monkeypatch):
+    monkeypatch.setenv("GCRL_IQE_KERNEL", "fast")
+    with pytest.raises(ValueError, match="valid values are auto, native, torch"):
+        iqe_native.mode()
+    monkeypatch.setenv("GCRL_IQE_KERNEL", "torch")
+    assert not iqe_native.supports(torch.zeros(2, 8))
+    # a machine without a working compiler: auto falls back to the torch form with a warning, native refuses
+    monkeypatch.setattr(iqe_native, "_library", None)
+    monkeypatch.setattr(iqe_native, "_build_error", None)
+    monkeypatch.setenv("GCRL_KERNEL_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "/bin/false")
+    monkeypatch.setenv("GCRL_IQE_KERNEL", "auto")
+    with pytest.warns(RuntimeWarning, match="using the torch form"):
+        assert iqe_native.library() is None
+    x = torch.randn(5, 16)
+    torch.testing.assert_close(qrl.iqe_components(x, x.flip(0), 8).sum(-1) >= 0, torch.ones(5, dtype=torch.bool))
+    monkeypatch.setenv("GCRL_IQE_KERNEL", "native")
+    with pytest.raises(RuntimeError, match="IQE C kernel is unavailable"):
+        iqe_native.library()
 
 
 def test_iqe_maxmean_reduction_and_alpha_init():

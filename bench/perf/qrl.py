@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 
 import torch
 from tensordict import TensorDict
@@ -160,12 +161,27 @@ def time_update(cfg: dict, device, reps: int, warmup: int, official_structure: b
     return median_ms(lambda: update(agent, batch), reps=reps, warmup=warmup, device=device)
 
 
+def _with_iqe_kernel(mode: str, fn):
+    """``fn()`` with ``GCRL_IQE_KERNEL`` set to ``mode`` (the autograd node keeps its implementation for backward)."""
+    previous = os.environ.get("GCRL_IQE_KERNEL")
+    os.environ["GCRL_IQE_KERNEL"] = mode
+    try:
+        return fn()
+    finally:
+        if previous is None:
+            del os.environ["GCRL_IQE_KERNEL"]
+        else:
+            os.environ["GCRL_IQE_KERNEL"] = previous
+
+
 def time_iqe(device, reps: int, batch: int = 4096, comps: int = 64, dims: int = 32) -> list[dict]:
     g = torch.Generator(device="cpu").manual_seed(0)
     x = torch.randn(batch, comps * dims, generator=g).to(device).requires_grad_()
     y = torch.randn(batch, comps * dims, generator=g).to(device).requires_grad_()
     w = torch.randn(batch, comps, generator=g).to(device)
     impls = {"ours (algos.qrl.iqe_components)": lambda: qrl.iqe_components(x, y, dims),
+             "ours, torch form (GCRL_IQE_KERNEL=torch)": lambda: _with_iqe_kernel(
+                 "torch", lambda: qrl.iqe_components(x, y, dims)),
              "endpoint sort + cumsum (torchqmet approach)": lambda: iqe_endpoint_sort(x, y, dims),
              "start sort + cummax, autograd": lambda: iqe_start_sort_autograd(x, y, dims)}
     # identical results (values and gradients) before timing
