@@ -6,7 +6,8 @@
    torch implementation in algos/qrl.py, `_IntervalUnionLength`).
    The gradient is piecewise constant: a start that opens a piece gets -1, the end attaining the running maximum
    where a piece closes gets +1 (it belongs to y if y > x, else to x). The forward pass writes these coefficients
-   (int8) so that the backward pass is a multiply-add.
+   (int8) so that the backward pass is a multiply-add. The sort is Batcher's odd-even merge network over
+   (order-preserving bits of the start, index) keys: branch-free, unlike an insertion sort (2.3x slower here).
 
    x: [R, D] starts shared by G partners y: [G, R, D]. Rows [r0, r1) only, so callers can split rows over threads. */
 #include <stdint.h>
@@ -16,24 +17,54 @@
 
 int iqe_max_dim(void) { return IQE_MAX_DIM; }
 
+/* float -> uint32 with the same order (negative floats reversed below the positive ones) */
+static inline uint32_t sortable_bits(float v)
+{
+    uint32_t u;
+    memcpy(&u, &v, sizeof u);
+    return u ^ ((uint32_t)(-(int32_t)(u >> 31)) | 0x80000000u);
+}
+
+/* Batcher's odd-even merge sort network on n (a power of two) keys, comparators touching a key >= d dropped
+   (those keys are +inf padding and never move). Data-independent, so the sort has no unpredictable branches. */
+static int batcher_network(int d, int n, uint8_t *lo, uint8_t *hi, int capacity)
+{
+    int count = 0;
+    for (int p = 1; p < n; p <<= 1)
+        for (int k = p; k >= 1; k >>= 1)
+            for (int j = k % p; j + k < n; j += 2 * k)
+                for (int i = 0; i < k && i + j + k < n; ++i)
+                    if ((i + j) / (2 * p) == (i + j + k) / (2 * p) && i + j + k < d && count < capacity) {
+                        lo[count] = (uint8_t)(i + j);
+                        hi[count] = (uint8_t)(i + j + k);
+                        ++count;
+                    }
+    return count;
+}
+
 void iqe_forward(const float *x, const float *y, float *out, int8_t *coef_x, int8_t *coef_y,
                  int64_t G, int64_t R, int64_t D, int64_t r0, int64_t r1)
 {
     float starts[IQE_MAX_DIM];
     int order[IQE_MAX_DIM];
+    uint64_t keys[IQE_MAX_DIM];
+    static const int max_comparators = 4096; /* Batcher's network for n = 256 has 3,839 */
+    uint8_t lo[4096], hi[4096];
+    int n = 1;
+    while (n < D) n <<= 1;
+    const int n_comparators = batcher_network((int)D, n, lo, hi, max_comparators);
     for (int64_t row = r0; row < r1; ++row) {
         const float *xr = x + row * D;
-        /* insertion sort: D is small (8-64), and the sort is done once for all G partners */
+        /* sort once for all G partners: keys (order-preserving bits of the start, index) through the network */
+        for (int j = 0; j < n; ++j) keys[j] = j < D ? ((uint64_t)sortable_bits(xr[j]) << 32) | (uint64_t)j : UINT64_MAX;
+        for (int c = 0; c < n_comparators; ++c) {
+            const uint64_t a = keys[lo[c]], b = keys[hi[c]];
+            keys[lo[c]] = a < b ? a : b;
+            keys[hi[c]] = a < b ? b : a;
+        }
         for (int j = 0; j < D; ++j) {
-            float v = xr[j];
-            int k = j;
-            while (k > 0 && starts[k - 1] > v) {
-                starts[k] = starts[k - 1];
-                order[k] = order[k - 1];
-                --k;
-            }
-            starts[k] = v;
-            order[k] = j;
+            order[j] = (int)(keys[j] & 0xFFFFFFFFu);
+            starts[j] = xr[order[j]];
         }
         for (int64_t g = 0; g < G; ++g) {
             const int64_t base = (g * R + row) * D;

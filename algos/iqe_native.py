@@ -2,7 +2,7 @@
 
 Why: on CPU the torch form of the IQE (``algos.qrl._IntervalUnionLength``) spends most of its time in ``torch.sort``
 over rows of 8–64 values and in the gathers, cummax and scatters around it (measured in ``make perf``). The same
-closed form as one pass per row (an insertion sort, the running maximum, the gradient coefficients) avoids the
+closed form as one pass per row (a sorting network, the running maximum, the gradient coefficients) avoids the
 temporaries. Results equal the torch form's (tests/test_qrl.py compares both, and both against brute force).
 
 Build: ``cc -O3 -shared -fPIC`` into ``$GCRL_KERNEL_CACHE`` (default ``~/.cache/gcrl-bench/kernels``), keyed by a

@@ -26,8 +26,8 @@ The method, top to bottom as this file tells it
    ``Σ_j (M_j − max(l_(j), M_(j−1)))`` so that ``d ≥ 0`` and ``d(u, u) = 0`` hold exactly in floating point.
    The gradient is written analytically: ``∂d_k/∂l`` is −1 at every start that opens a new piece, ``∂d_k/∂r``
    is +1 at the end that closes a piece (the running-max argmax); everything else is 0. On CPU, float32 inputs go to
-   a C kernel (``algos/iqe_kernel.c`` via :mod:`algos.iqe_native`: one pass per row, an insertion sort of the D
-   starts shared by all partners, the running max, and the gradient coefficients stored as int8 for the backward);
+   a C kernel (``algos/iqe_kernel.c`` via :mod:`algos.iqe_native`: one pass per row, a branch-free sorting network
+   over the D starts shared by all partners, the running max, and the gradient coefficients stored as int8 for the backward);
    other inputs, and machines without a C compiler, use the torch form (:class:`_IntervalUnionLength`, rows in
    cache-sized chunks). Both equal a brute-force union sweep in the tests. Measured (results/perf.md, one thread,
    same run, 2026-12-15) forward+backward at (4096, 2048), 64×32: C kernel 161 ms, torch form 392 ms, the
@@ -662,11 +662,14 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
     """
     loss = build_loss(cfg, obs_dim, goal_dim, act_dim, device)
     lrs, wd = effective_lrs(cfg), cfg["optim"]["weight_decay"]
+    # torch's fused AdamW: the same update as the for-loop default, one kernel per optimizer (~8 % of a CPU step at
+    # paper widths, results/perf.md)
+    fused = torch.device(device).type in ("cpu", "cuda")
     optimizers: list[torch.optim.Optimizer] = []
     groups: dict[str, list[torch.optim.Optimizer]] = {"critic_lr": [], "lambda_lr": [], "actor_lr": []}
 
     def add(name: str, params, weight_decay: float) -> None:
-        optimizers.append(torch.optim.AdamW(params, lr=lrs[name], weight_decay=weight_decay))
+        optimizers.append(torch.optim.AdamW(params, lr=lrs[name], weight_decay=weight_decay, fused=fused))
         groups[name].append(optimizers[-1])
 
     for critic in loss.critics:

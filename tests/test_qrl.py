@@ -113,7 +113,7 @@ def test_iqe_c_kernel_equals_torch_form_values_and_gradients(threads, monkeypatc
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        for rows, dims, partners in [(257, 8, 1), (101, 16, 3), (64, 64, 2)]:
+        for rows, dims, partners in [(257, 8, 1), (101, 16, 3), (64, 64, 2), (50, 13, 2), (20, 200, 1)]:
             x = torch.randn(rows, dims, generator=g, requires_grad=True)
             y = torch.randn(partners, rows, dims, generator=g, requires_grad=True)
             w = torch.randn(partners, rows, generator=g)

@@ -156,6 +156,10 @@ def time_update(cfg: dict, device, reps: int, warmup: int, official_structure: b
     if official_structure:  # same parameters, official computation structure
         ours = agent.loss_module
         agent.loss_module = OfficialStructureLoss(list(ours.critics), ours.actor, cfg["loss"], bf16=ours.bf16)
+        # and the official optimizer implementation: torch's default (for-loop) AdamW, not the fused one we use
+        agent.optimizers = [torch.optim.AdamW(o.param_groups[0]["params"], lr=o.param_groups[0]["lr"],
+                                              weight_decay=o.param_groups[0]["weight_decay"])
+                            for o in agent.optimizers]
     batch = _random_batch(cfg["train"]["batch_size"], device)
 
     return median_ms(lambda: update(agent, batch), reps=reps, warmup=warmup, device=device)
