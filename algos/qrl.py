@@ -30,8 +30,8 @@ The method, top to bottom as this file tells it
    over the D starts shared by all partners, the running max, and the gradient coefficients stored as int8 for the backward);
    other inputs, and machines without a C compiler, use the torch form (:class:`_IntervalUnionLength`, rows in
    cache-sized chunks). Both equal a brute-force union sweep in the tests. Measured (results/perf.md, one thread,
-   same run, 2026-12-15) forward+backward at (4096, 2048), 64×32: C kernel 161 ms, torch form 392 ms, the
-   endpoint-sort form the official code uses 1,318 ms (8.2× and 3.4×).
+   same run, 2026-12-15) forward+backward at (4096, 2048), 64×32: C kernel 127 ms, torch form 513 ms, the
+   endpoint-sort form the official code uses 1,240 ms (9.8× and 2.4×).
 2. **Critic** (×2, independent: own encoder, projector, IQE α, dynamics, λ and optimizers).
    ``z = f(s)``, ``z' = f(s')`` (one encoder call), ``d_θ(s, g) = IQE(h(f(s)), h(f(g)))`` with projector ``h``.
    Random goals are the batch's next-state latents rolled by one: ``g_i = s'_{i-1}``.
@@ -179,8 +179,8 @@ untested here); it takes the value measurements.md's prototype trained with at 2
 ``smoke`` (widths 32, latent 16, IQE 4×8, batch 64, 30 steps) is not meant to learn and applies no scaling.
 
 *Precision.* ``model.bf16`` (autocast; the IQE stays float32) is off in every profile. Its speed depends on the CPU:
-on a Xeon with AMX-BF16 (2026-12-15, results/perf.md) the paper-config update took 4.7 s against 11.5 s in fp32
-(2.5×; 2.1× at paper widths with batch 256, 1.2× at the quick size); on the earlier machine without AMX it was 0.5–0.9×
+on a Xeon with AMX-BF16 (2026-12-15, results/perf.md) the paper-config update took 3.8 s against 11.4 s in fp32
+(3.0×; 1.9× at paper widths with batch 256, 1.2× at the quick size); on the earlier machine without AMX it was 0.5–0.9×
 fp32. It is not safe to switch on as it stands: a critic-only run on large (seed 0, quick sizes) with ``model.bf16``
 reached Spearman 0.75 against the cell geodesic and greedy-descent success 0.34–0.38 at 2.5k–7.5k steps, where fp32
 reached 0.92–0.93 and 0.65–0.77; its local distances sat at exactly zero violation (all ≤ 1) while the push stalled.
