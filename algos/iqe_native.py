@@ -57,8 +57,11 @@ def _build() -> ctypes.CDLL:
     source = _SOURCE.read_bytes()
     key = hashlib.sha256(source + " ".join([compiler, *_FLAGS]).encode()).hexdigest()[:16]
     target = _cache_dir() / f"iqe_kernel_{key}.so"
-    if not target.exists():
+    try:
         target.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:  # read-only home (some CI runners): build per process in the temp directory instead
+        target = Path(tempfile.mkdtemp(prefix="gcrl-kernels-")) / target.name
+    if not target.exists():
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
             built = Path(tmp) / target.name
             result = subprocess.run([compiler, *_FLAGS, str(_SOURCE), "-o", str(built)],
