@@ -636,7 +636,7 @@ def effective_lrs(cfg: dict) -> dict[str, float]:
     ``optim.budget_scaled`` (none in ``paper``), the configured value for the others."""
     o = cfg["optim"]
     ref = o.get("budget_reference_steps")
-    factor = max(1.0, ref / cfg["train"]["steps"]) if ref else 1.0
+    factor = max(1.0, ref / max(int(cfg["train"]["steps"]), 1)) if ref else 1.0  # steps = 0: an untrained baseline
     return {k: o[k] * (factor if k in o.get("budget_scaled", []) else 1.0)
             for k in ("critic_lr", "lambda_lr", "actor_lr")}
 

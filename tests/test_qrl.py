@@ -493,6 +493,8 @@ def test_profiles_paper_is_published_and_quick_budget_rule():
     assert lrs["lambda_lr"] == pytest.approx(1e-2 * 200_000 / q["train"]["steps"])
     q["train"]["steps"] = 200_000  # the rule reduces to the paper at the paper's budget
     assert qrl.effective_lrs(q)["lambda_lr"] == pytest.approx(1e-2)
+    q["train"]["steps"] = 0  # an untrained baseline (the smoke-run test's reference) still builds
+    assert qrl.effective_lrs(q)["lambda_lr"] == pytest.approx(1e-2 * 200_000)
     for name in ("paper", "quick", "smoke"):
         prof = qrl.PROFILES[name]
         assert {"train", "sampler", "model", "optim", "loss"} <= set(prof)
@@ -611,13 +613,14 @@ def test_learned_distance_tracks_maze_geodesic(umaze_data):
     assert rho >= 0.85, rho  # measured 0.899 (seed 0, 800 steps, 30k-step umaze)
 
 
-@pytest.mark.slow
 def test_qrl_smoke_run_beats_random(umaze_name, tmp_path: Path):
-    """A shortened quick-profile run on the session's umaze dataset beats the untrained (centred) policy."""
+    """A shortened quick-profile run on the session's umaze dataset beats the untrained (centred) policy and the
+    uniform-random one on multi-goal. Measured (2026-12-15, 2,000 steps, 100 episodes): 65.1 ± 9.0 (seed 0; 1,500
+    steps: 59.0 / 60.0 for seeds 1 / 2) against −17.3 untrained; ~60–85 s on one thread."""
     config = pytest.importorskip("bench.config")
     train = pytest.importorskip("bench.train")
-    common = ["dataset.size=30000", "eval.episodes=100", "train.eval_every=0"]
-    cfg = config.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=5000"])
+    common = ["dataset.size=30000", "eval.episodes=100", "train.eval_every=0", 'eval.protocols=["multi_goal"]']
+    cfg = config.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=2000"])
     rec = train.run(cfg, tmp_path / "qrl.json", quiet=True)
     cfg0 = config.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=0"])
     rec0 = train.run(cfg0, tmp_path / "qrl0.json", quiet=True)
