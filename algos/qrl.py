@@ -154,8 +154,8 @@ actor lrs (``optim.cosine_decay``) 10.6 at 20k in the rollout score, with BC on 
 that moves it is the near-pair push (``loss.push_near_goals = 16``): descent 0.81 / 0.84 / 0.835 at 7.5k / 10k /
 12.5k (baseline 0.77 / 0.74 / 0.72), the evaluation goal reached from 19 / 46 / 38 of 46 cells (baseline 4 / 8 / 4),
 Spearman 0.943–0.954; four near goals instead of 16 did not. But the better probe did not become a better policy: full
-quick runs with it on large (results/ablations/qrl_push_near_goals/, 500 episodes) score 31.6 / 2.2 single-goal on
-seeds 0 / 1 (recipe QRL 2.2 / 5.7, GCBC 151.7 / 1.7) and 113.7 / 127.5 multi-goal, at 2.3× the wall time (1,861–1,887
+quick runs with it on large (results/ablations/qrl_push_near_goals/, 500 episodes) score 31.6 / 2.2 / 3.3 single-goal on
+seeds 0 / 1 / 2 (recipe QRL 2.2 / 5.7 / 9.9, GCBC 151.7 / 1.7 / 130.5) and 113.7 / 127.5 / 89.6 multi-goal, at 2.3× the wall time (1,861–1,887
 s, torch-form IQE; with the C kernel its update costs 1.33× the plain one, results/perf.md). So it stays an opt-in switch, off in every profile. The policy's failures track the critic's remaining traps
 exactly: with the switch at a 10k-step budget (seed 0, 22.0 single-goal over 200 episodes) greedy cell descent reaches
 the evaluation goal from 37 of 46 cells with local minima left at cells (3, 8), (1, 6), (7, 1), and 10 of 50
