@@ -314,13 +314,20 @@ def iqe_components_shared(x: torch.Tensor, ys: Sequence[torch.Tensor], dim_per_c
 
 
 class IQE(nn.Module):
-    r"""IQE-maxmean head: ``d = α·max_k d_k + (1−α)·mean_k d_k``, ``α = sigmoid(α_raw)``, ``α_raw⁽⁰⁾ = −1``."""
+    r"""IQE-maxmean head: ``d = α·max_k d_k + (1−α)·mean_k d_k``, ``α = sigmoid(α_raw)``, ``α_raw⁽⁰⁾ = −1``.
 
-    def __init__(self, num_components: int, dim_per_component: int):
+    ``fixed_alpha`` (opt-in, ``model.iqe_fixed_alpha``): hold α at that value (a buffer, not trained)."""
+
+    def __init__(self, num_components: int, dim_per_component: int, fixed_alpha: float | None = None):
         super().__init__()
         self.num_components = num_components
         self.dim_per_component = dim_per_component
-        self.raw_alpha = nn.Parameter(torch.tensor(-1.0))
+        if fixed_alpha is None:
+            self.raw_alpha = nn.Parameter(torch.tensor(-1.0))
+        else:
+            if not 0.0 < fixed_alpha < 1.0:
+                raise ValueError(f"model.iqe_fixed_alpha must lie in (0, 1) (or be null: learned); got {fixed_alpha}")
+            self.register_buffer("raw_alpha", torch.tensor(math.log(fixed_alpha / (1.0 - fixed_alpha))))
 
     @property
     def input_size(self) -> int:
@@ -382,7 +389,7 @@ class QuasimetricCritic(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, m: dict, init_lambda: float):
         super().__init__()
         latent = m["latent_dim"]
-        self.iqe = IQE(m["iqe_components"], m["iqe_dim_per_component"])
+        self.iqe = IQE(m["iqe_components"], m["iqe_dim_per_component"], m.get("iqe_fixed_alpha"))
         self.encoder = mlp(obs_dim, m["encoder"], latent)
         self.projector = mlp(latent, m["projector"], self.iqe.input_size)
         self.dynamics = mlp(latent + act_dim, m["dynamics"], latent, zero_last=True)
@@ -592,7 +599,8 @@ _PAPER_STEPS = 200_000
 # Opt-in switches, off (the value shown) in every profile and absent from them, so that records of runs without them
 # keep their config hash; set from the command line, e.g.
 # ``python -m bench train --algo qrl --maze large --profile quick --set loss.push_near_goals=16``.
-OPTIONAL_CONFIG = {"loss.actor_future_goals": False, "loss.push_near_goals": 0, "optim.cosine_decay": []}
+OPTIONAL_CONFIG = {"loss.actor_future_goals": False, "loss.push_near_goals": 0, "optim.cosine_decay": [],
+                   "model.iqe_fixed_alpha": None}
 
 PROFILES: dict[str, dict] = {
     "paper": {

@@ -449,6 +449,25 @@ def test_opt_in_switches_are_settable_but_absent_from_every_profile():
         config.resolve("gcbc", "umaze", "quick", 0, ["loss.push_near_goals=16"])  # QRL's switches only
 
 
+def test_fixed_alpha_holds_the_maxmean_mix_and_is_not_trained():
+    cfg = _smoke_cfg()
+    cfg["model"]["iqe_fixed_alpha"] = 0.25
+    agent = qrl.make_agent(cfg, 4, 4, 2, "cpu")
+    trained = {id(p) for o in agent.optimizers for g in o.param_groups for p in g["params"]}
+    for critic in agent.loss_module.critics:
+        assert torch.sigmoid(critic.iqe.raw_alpha).item() == pytest.approx(0.25)
+        assert id(critic.iqe.raw_alpha) not in trained and not critic.iqe.raw_alpha.requires_grad
+    _step(agent, _batch())
+    assert all(torch.sigmoid(c.iqe.raw_alpha).item() == pytest.approx(0.25) for c in agent.loss_module.critics)
+    x, y = torch.randn(5, 8 * 4), torch.randn(5, 8 * 4)
+    head = agent.loss_module.critics[0].iqe
+    comps = qrl.iqe_components(x, y, head.dim_per_component)
+    torch.testing.assert_close(head(x, y), 0.25 * comps.amax(-1) + 0.75 * comps.mean(-1))
+    cfg["model"]["iqe_fixed_alpha"] = 1.0
+    with pytest.raises(ValueError, match=r"iqe_fixed_alpha must lie in \(0, 1\)"):
+        qrl.make_agent(cfg, 4, 4, 2, "cpu")
+
+
 def test_cosine_decay_of_chosen_learning_rates():
     cfg = _smoke_cfg()
     cfg["train"]["steps"] = 10
