@@ -135,7 +135,11 @@ official argmax-of-100-samples "mode" is no better (−14.2). On large every see
 between 15k and 20k (seeds 0/1/2: 20 / 114 / 77 → 2 / 6 / 10); with the actor lr cosine-decayed to 0 it still does
 (seed 2: 108 at 10k, 47 at 15k, 15 at 20k, while λ keeps rising 287 → 344 → 348), so the actor follows a critic
 that is still changing; at 40k steps (λ flat at ≈ 350 from 20k) it keeps swinging (50-episode points 21 / 13 / 32 /
-15 / 21 / 3 / 48 / 2 every 5k; 6.8 at the end), so more steps alone do not fix it. (4) BC alone with this actor (clipped tanh-Gaussian,
+15 / 21 / 3 / 48 / 2 every 5k; 6.8 at the end), so more steps alone do not fix it. *Correction (session 5):* that
+"collapse" compares 50-episode curve points with the 500-episode final, and the curve's 50 single-goal starts are the
+final evaluation's first 50, which are easier on large: in the same final evaluations the first 50 episodes score
+15.1 / 15.1 / 20.9 (seeds 0/1/2) against 2.2 / 5.7 / 9.9 over all 500. A run stopped at 15k steps (seed 1, λ lr kept at
+the 20k value) scored −0.3 over 500 episodes (first 50: 5.1), so large single-goal is poor at 15k as at 20k. (4) BC alone with this actor (clipped tanh-Gaussian,
 geometric future goals, 20k steps) scores 19 (tanh(μ)) where Gaussian GCBC scores 121: 36 % of the dataset's actions
 sit on the ±1 clip, the fitted pre-tanh std is ≈ 2.3, so the BC term is no GCBC-strength safety net. (5) Single-goal
 scores swing between checkpoints for every seed (seed 0: 77 at 10k, −14 at 15k, 109 at 20k; 50 episodes each) and for
@@ -163,7 +167,12 @@ rolled-out episodes end in the (3, 8) trap, 3 more against the wall above the go
 pairs at 10k–12.5k steps, and one-step greedy action selection through the latent dynamics is more fragile than cell
 descent (velocity, diagnosis (2)); the next candidates are the eval-time action (sample mean vs ``tanh(μ)``, (3)) and
 a critic trained to a converged geometry (paper widths, a GPU) before the actor.
-``loss.actor_future_goals``, ``optim.cosine_decay`` and ``loss.push_near_goals`` stay available as opt-in switches
+(7) The learned max-mean α saturates: in every quick run both critics' α climbs from 0.27 to ≥ 0.99 by 10–15k steps,
+so with 8 components (the paper has 64) ``d`` becomes a pure max and the actor's gradient flows through one component.
+Holding α at its initial value (``model.iqe_fixed_alpha = 0.269``; results/ablations/qrl_fixed_alpha/) lifts large on
+every seed: multi-goal 157.2 / 140.4 / 154.0 (recipe 119.3 / 133.7 / 119.8), single-goal 77.5 / 2.8 / 18.9 (recipe
+2.2 / 5.7 / 9.9). GCBC stays ahead (94.6 / 174.4), and umaze seed 1 gets worse (multi-goal 72.8 against 113.0).
+``loss.actor_future_goals``, ``optim.cosine_decay``, ``loss.push_near_goals`` and ``model.iqe_fixed_alpha`` stay available as opt-in switches
 (``OPTIONAL_CONFIG``, settable from the command line); every profile leaves them off and out, so existing records keep
 their config hash.
 
