@@ -171,7 +171,8 @@ a critic trained to a converged geometry (paper widths, a GPU) before the actor.
 so with 8 components (the paper has 64) ``d`` becomes a pure max and the actor's gradient flows through one component.
 Holding α at its initial value (``model.iqe_fixed_alpha = 0.269``; results/ablations/qrl_fixed_alpha/) lifts large on
 every seed: multi-goal 157.2 / 140.4 / 154.0 (recipe 119.3 / 133.7 / 119.8), single-goal 77.5 / 2.8 / 18.9 (recipe
-2.2 / 5.7 / 9.9). GCBC stays ahead (94.6 / 174.4), and umaze seed 1 gets worse (multi-goal 72.8 against 113.0).
+2.2 / 5.7 / 9.9). GCBC stays ahead (94.6 / 174.4), and medium and umaze get worse (medium single-goal 19.8 / 97.3 against 88.7 /
+157.0 on seeds 0 / 1; umaze seed 1 multi-goal 72.8 against 113.0).
 ``loss.actor_future_goals``, ``optim.cosine_decay``, ``loss.push_near_goals`` and ``model.iqe_fixed_alpha`` stay available as opt-in switches
 (``OPTIONAL_CONFIG``, settable from the command line); every profile leaves them off and out, so existing records keep
 their config hash.
