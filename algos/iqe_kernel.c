@@ -25,16 +25,19 @@ static inline uint32_t sortable_bits(float v)
     return u ^ ((uint32_t)(-(int32_t)(u >> 31)) | 0x80000000u);
 }
 
-/* Batcher's odd-even merge sort network on n (a power of two) keys, comparators touching a key >= d dropped
-   (those keys are +inf padding and never move). Data-independent, so the sort has no unpredictable branches. */
-static int batcher_network(int d, int n, uint8_t *lo, uint8_t *hi, int capacity)
+/* Batcher's odd-even merge sort network for d keys: the network on n = next power of two, minus the comparators
+   that touch a key >= d (an implicit +inf padding that would never move). Data-independent, so the sort has no
+   unpredictable branches. */
+#define IQE_MAX_COMPARATORS 4096 /* the network for n = 256 has 3,839 */
+static int batcher_network(int d, uint8_t *lo, uint8_t *hi)
 {
-    int count = 0;
+    int n = 1, count = 0;
+    while (n < d) n <<= 1;
     for (int p = 1; p < n; p <<= 1)
         for (int k = p; k >= 1; k >>= 1)
             for (int j = k % p; j + k < n; j += 2 * k)
                 for (int i = 0; i < k && i + j + k < n; ++i)
-                    if ((i + j) / (2 * p) == (i + j + k) / (2 * p) && i + j + k < d && count < capacity) {
+                    if ((i + j) / (2 * p) == (i + j + k) / (2 * p) && i + j + k < d) {
                         lo[count] = (uint8_t)(i + j);
                         hi[count] = (uint8_t)(i + j + k);
                         ++count;
@@ -48,15 +51,12 @@ void iqe_forward(const float *x, const float *y, float *out, int8_t *coef_x, int
     float starts[IQE_MAX_DIM];
     int order[IQE_MAX_DIM];
     uint64_t keys[IQE_MAX_DIM];
-    static const int max_comparators = 4096; /* Batcher's network for n = 256 has 3,839 */
-    uint8_t lo[4096], hi[4096];
-    int n = 1;
-    while (n < D) n <<= 1;
-    const int n_comparators = batcher_network((int)D, n, lo, hi, max_comparators);
+    uint8_t lo[IQE_MAX_COMPARATORS], hi[IQE_MAX_COMPARATORS];
+    const int n_comparators = batcher_network((int)D, lo, hi);
     for (int64_t row = r0; row < r1; ++row) {
         const float *xr = x + row * D;
         /* sort once for all G partners: keys (order-preserving bits of the start, index) through the network */
-        for (int j = 0; j < n; ++j) keys[j] = j < D ? ((uint64_t)sortable_bits(xr[j]) << 32) | (uint64_t)j : UINT64_MAX;
+        for (int j = 0; j < D; ++j) keys[j] = ((uint64_t)sortable_bits(xr[j]) << 32) | (uint64_t)j;
         for (int c = 0; c < n_comparators; ++c) {
             const uint64_t a = keys[lo[c]], b = keys[hi[c]];
             keys[lo[c]] = a < b ? a : b;

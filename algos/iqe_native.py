@@ -81,6 +81,8 @@ def _build() -> ctypes.CDLL:
 def _loaded() -> ctypes.CDLL | None:
     """The kernel, built and loaded once per process (None if that failed; the reason is kept in ``_build_error``)."""
     global _library, _build_error
+    if _library is not None:  # the hot path: every IQE call asks
+        return _library
     with _lock:
         if _library is None and _build_error is None:
             try:

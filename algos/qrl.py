@@ -399,7 +399,7 @@ class QuasimetricCritic(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, m: dict, init_lambda: float):
         super().__init__()
         latent = m["latent_dim"]
-        self.iqe = IQE(m["iqe_components"], m["iqe_dim_per_component"], m.get("iqe_fixed_alpha"))
+        self.iqe = IQE(m["iqe_components"], m["iqe_dim_per_component"], opt_in(m, "model.iqe_fixed_alpha"))
         self.encoder = mlp(obs_dim, m["encoder"], latent)
         self.projector = mlp(latent, m["projector"], self.iqe.input_size)
         self.dynamics = mlp(latent + act_dim, m["dynamics"], latent, zero_last=True)
@@ -503,8 +503,8 @@ class QRLLoss(LossModule):
         self.dynamics_weight = float(loss_cfg["dynamics_weight"])
         self.bc_weight = float(loss_cfg["bc_weight"])
         self.bc_clip = float(loss_cfg.get("bc_clip", 0.999))
-        self.actor_future_goals = bool(loss_cfg.get("actor_future_goals", False))
-        self.push_near_goals = int(loss_cfg.get("push_near_goals", 0))
+        self.actor_future_goals = bool(opt_in(loss_cfg, "loss.actor_future_goals"))
+        self.push_near_goals = int(opt_in(loss_cfg, "loss.push_near_goals"))
         self.bf16 = bf16
         self._terms = torch.compile(self._compute_terms) if compile else self._compute_terms
 
@@ -612,6 +612,11 @@ _PAPER_STEPS = 200_000
 OPTIONAL_CONFIG = {"loss.actor_future_goals": False, "loss.push_near_goals": 0, "optim.cosine_decay": [],
                    "model.iqe_fixed_alpha": None}
 
+
+def opt_in(section: dict, dotted: str):
+    """The value of opt-in switch ``dotted`` in its config ``section``, or its off value from ``OPTIONAL_CONFIG``."""
+    return section.get(dotted.rsplit(".", 1)[1], OPTIONAL_CONFIG[dotted])
+
 PROFILES: dict[str, dict] = {
     "paper": {
         "train": {"steps": _PAPER_STEPS, "batch_size": 4096, "eval_every": 20_000, "log_every": 1000},
@@ -694,7 +699,7 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
         add("critic_lr", critic.model_parameters(), wd)
         add("lambda_lr", [critic.raw_lagrange], 0.0)
     add("actor_lr", loss.actor.parameters(), wd)
-    decayed = list(cfg["optim"].get("cosine_decay", []))
+    decayed = list(opt_in(cfg["optim"], "optim.cosine_decay"))
     unknown = sorted(set(decayed) - set(groups))
     if unknown:
         raise ValueError(f"optim.cosine_decay: unknown lr(s) {unknown}; valid: {', '.join(groups)}")

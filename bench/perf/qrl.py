@@ -13,6 +13,7 @@ import argparse
 import copy
 import json
 import os
+from unittest import mock
 
 import torch
 from tensordict import TensorDict
@@ -165,17 +166,9 @@ def time_update(cfg: dict, device, reps: int, warmup: int, official_structure: b
     return median_ms(lambda: update(agent, batch), reps=reps, warmup=warmup, device=device)
 
 
-def _with_iqe_kernel(mode: str, fn):
-    """``fn()`` with ``GCRL_IQE_KERNEL`` set to ``mode`` (the autograd node keeps its implementation for backward)."""
-    previous = os.environ.get("GCRL_IQE_KERNEL")
-    os.environ["GCRL_IQE_KERNEL"] = mode
-    try:
-        return fn()
-    finally:
-        if previous is None:
-            del os.environ["GCRL_IQE_KERNEL"]
-        else:
-            os.environ["GCRL_IQE_KERNEL"] = previous
+def _torch_form(fn):
+    """``fn`` run with ``GCRL_IQE_KERNEL=torch`` (the autograd node keeps its implementation for the backward)."""
+    return lambda: mock.patch.dict(os.environ, {"GCRL_IQE_KERNEL": "torch"})(fn)()
 
 
 def time_iqe(device, reps: int, batch: int = 4096, comps: int = 64, dims: int = 32) -> list[dict]:
@@ -184,8 +177,7 @@ def time_iqe(device, reps: int, batch: int = 4096, comps: int = 64, dims: int = 
     y = torch.randn(batch, comps * dims, generator=g).to(device).requires_grad_()
     w = torch.randn(batch, comps, generator=g).to(device)
     impls = {"ours (algos.qrl.iqe_components)": lambda: qrl.iqe_components(x, y, dims),
-             "ours, torch form (GCRL_IQE_KERNEL=torch)": lambda: _with_iqe_kernel(
-                 "torch", lambda: qrl.iqe_components(x, y, dims)),
+             "ours, torch form (GCRL_IQE_KERNEL=torch)": _torch_form(lambda: qrl.iqe_components(x, y, dims)),
              "endpoint sort + cumsum (torchqmet approach)": lambda: iqe_endpoint_sort(x, y, dims),
              "start sort + cummax, autograd": lambda: iqe_start_sort_autograd(x, y, dims)}
     # identical results (values and gradients) before timing
