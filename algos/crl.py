@@ -1,5 +1,9 @@
 r"""Contrastive RL (Eysenbach, Zhang, Salakhutdinov, Levine, NeurIPS 2022) as a TorchRL ``LossModule``.
 
+Contrastive RL learns a goal-conditioned critic by contrastive classification (is this goal a future state of this
+state-action, or another sample's?), whose logit is a goal-conditioned value up to a constant, and trains the actor
+to maximise it. Measurements and results: docs/methods/crl.md.
+
 Critic (twin, k = 1, 2; independent encoders): f_k(s, a, g) = φ_k(s, a)ᵀ ψ_k(g), with g = the goal state restricted to
 ``model.goal_dims`` (xy by default; ``None`` = the full state). For a batch of B transitions whose goals g_j are
 geometric future states of the same episode (P(Δ) ∝ 0.99^(Δ−1), Δ ≥ 1; sampler spec ``{"kind": "future",
@@ -22,17 +26,17 @@ with the batch's own future goals, bc = 0.05 and α = 0 (state inputs). Determin
 
 The twin critics are one ``algos.nets.EnsembleMLP`` each for φ and ψ (stacked weights, K = 2).
 
-Deviations from the paper / official code, each a config value:
+Deviations:
 
-| config value | here | paper / official | why |
-|---|---|---|---|
-| ``train.steps`` (paper) | 1,000,000 gradient steps | ambiguous: the offline config counts learner steps of 64 SGD updates (google-research PR #1198) | 1M single-batch updates is the common offline budget; state it, override if needed |
-| ``train.steps`` quick / smoke | 25,000 / 20 | — | 14 ms per bare update on one thread, ~25 ms per loop step with sampling on the shared machine (measured) → ≈ 10 min with evaluation / seconds |
-| ``model.hidden`` quick | (256, 256) | (1024, 1024) | CPU budget: paper widths at batch 1024 are ~0.4 s/step on one thread |
-| ``train.batch_size`` quick | 256 | 1024 | CPU budget (note: B also sets the number of negatives, B − 1) |
-| ``model.goal_dims`` | [0, 1] (xy) | not stated for maze2d (AntMaze uses the xy goal indices) | eval goals are [gx, gy, 0, 0]; set ``null`` for the full state |
-| distribution | ``algos.nets.TanhGaussian`` in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian (acme, min scale 1e-3) | torchrl 0.15 ``TanhNormal`` host-syncs on every construction; scale = biased softplus + 1e-4 |
-| weights init | ``nn.Linear`` default (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default |
+| value | paper value | why |
+|---|---|---|
+| ``train.steps = 1,000,000`` gradient steps (paper) | ambiguous: the offline config counts learner steps of 64 SGD updates (google-research PR #1198) | 1M single-batch updates is the common offline budget; stated here, override if needed. |
+| ``train.steps = 25,000`` (quick) / ``20`` (smoke) | — | About 10 min per run on one CPU thread with sampling and evaluation / seconds (docs/methods/crl.md). |
+| ``model.hidden = (256, 256)`` (quick) | (1024, 1024) | CPU budget: paper widths at batch 1024 are far too slow on one thread (docs/methods/crl.md). |
+| ``train.batch_size = 256`` (quick) | 1024 | CPU budget (B also sets the number of negatives, B − 1). |
+| ``model.goal_dims = [0, 1]`` (xy) | not stated for maze2d (AntMaze uses the xy goal indices) | Eval goals are [gx, gy, 0, 0]; set ``null`` for the full state. |
+| distribution: ``algos.nets.TanhGaussian`` in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian (acme, min scale 1e-3) | torchrl 0.15 ``TanhNormal`` host-syncs on every construction; scale = biased softplus + 1e-4. |
+| weights init: ``nn.Linear`` default (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default. |
 """
 from __future__ import annotations
 

@@ -9,12 +9,17 @@ The loss is TorchRL's ``BCLoss`` (negative log-likelihood) over a goal-condition
 ``loc = MLP([s, g])`` (GELU), state-independent learned ``log σ``; the evaluation action is the mean (the mode),
 clipped to [−1, 1] by the environment.
 
-Deviations (``quick`` and ``smoke`` only; ``paper`` is OGBench's configuration):
-| value | quick | paper | why |
-|---|---|---|---|
-| train.steps | 30,000 | 1,000,000 | a 2-core CPU budget; GCBC's loss plateaus well before (measurements.md) |
-| train.batch_size | 512 | 1024 | CPU budget |
-| model.hidden | (256, 256, 256) | (512, 512, 512) | CPU budget |
+Profiles: ``paper`` is OGBench's configuration; ``quick`` and ``smoke`` deviate from it. Knobs: ``model.hidden``,
+``model.init_log_std``, ``optim.lr``. Measurements and results: docs/methods/gcbc.md.
+
+Deviations:
+
+| value | paper value | why |
+|---|---|---|
+| ``train.steps = 30,000`` (quick) | 1,000,000 | A 2-core CPU budget; GCBC's loss plateaus well before 1M steps (docs/methods/gcbc.md). |
+| ``train.batch_size = 512`` (quick) | 1024 | CPU budget. |
+| ``model.hidden = (256, 256, 256)`` (quick) | (512, 512, 512) | CPU budget. |
+| smoke: ``train.steps = 300``, ``train.batch_size = 256``, ``model.hidden = (64, 64)``, ``optim.lr = 1e-3`` | 1,000,000 / 1024 / (512, 512, 512) / 3e-4 | Plumbing check in seconds, not meant to learn. |
 """
 from __future__ import annotations
 

@@ -1,6 +1,9 @@
 r"""MSG — Model Standard-deviation Gradients (Ghasemipour, Gu, Nachum, NeurIPS 2022), and MSG + HER.
 
-Two configurations in one module (``algos/__init__.py``): ``"msg": PROFILES`` and ``"msg_her": HER_PROFILES``.
+MSG is an offline actor-critic with CQL-regularised critics: a large ensemble of independently trained Q-functions,
+each with its own target and its own next action, and an actor that maximises a pessimistic lower confidence bound
+(ensemble mean minus a multiple of the ensemble std). Two configurations in one module (``algos/__init__.py``):
+``"msg": PROFILES`` and ``"msg_her": HER_PROFILES``. Measurements and results: docs/methods/msg.md.
 
 Ensemble of K independently initialised Q-networks ``Q_k`` (K = 64), each with its **own** EMA target ``Q̄_k``
 (Polyak τ = 0.005, TorchRL ``SoftUpdate``) and its **own** next action ``a'_k ~ π(·|s')``::
@@ -20,7 +23,7 @@ afterwards (lower confidence bound, population std over the ensemble, β = −8)
     LCB(s, ã) = mean_k Q_k(s, ã) + β · std_k Q_k(s, ã)
     L_π       = mean_b[ α · log π(ã_b | s_b) − LCB(s_b, ã_b) ],   ã = rsample (critic parameters detached)
 SAC-adaptive entropy temperature (after the warm-up; frozen during BC, whose saturated data actions drive the
-entropy far below the target and would inflate α — measured: α 1 → 6.5 during an 800-step warm-up)::
+entropy far below the target and would inflate α; docs/methods/msg.md)::
 
     L_α = − mean_b[ log α · (log π(ã_b | s_b) + H_target) ],   H_target = −|A|
 
@@ -39,43 +42,31 @@ MSG + HER (``HER_PROFILES``): Q(s,a,g), π(a|s,g) with hindsight goals from the 
 
 The ensemble is ONE module with stacked weights (``EnsembleMLP``: one ``torch.baddbmm`` per layer for all members);
 a Python loop over the same stacked weights (unbound once per call) is the alternative (``model.ensemble_impl``:
-"batched" | "loop" | "auto"; "auto" picks ``ENSEMBLE_IMPL_BY_DEVICE``). Measured on this 2-core CPU, one thread,
-interleaved rounds (``OMP_NUM_THREADS=1 python -m bench.perf.crl_msg --threads 1``), a full MSG-64 update (paper
-config, 43.7 GFLOP): loop 448 ms (1.9× its FLOP-bound time at the same-run 4096² GEMM rate of 187 GFLOP/s),
-batched 565 ms (2.4×); bf16 autocast 2.1–2.9 s (this CPU's bf16 GEMM ran at 33 GFLOP/s on one thread). So "auto" =
-loop on CPU and batched on CUDA (batched matmul is the standard GPU form; not measured here: no GPU).
+"batched" | "loop" | "auto"; "auto" picks ``ENSEMBLE_IMPL_BY_DEVICE``: the loop on CPU, where ``make perf`` measured
+it faster, and batched on CUDA, the standard GPU form; docs/methods/msg.md). ``model.autocast``: None (fp32) or
+"bf16"; ``loss.bc_steps``: length of the BC warm-up.
 
-Deviations from the paper, each a config value:
+Deviations:
 
-| config value | here | paper | why |
-|---|---|---|---|
-| ``train.steps`` (paper) | 1,000,000 | 2.2 M (D4RL AntMaze) | Maze2D datasets are 1M transitions; 1M is the suite's paper-scale budget; set 2_200_000 to match |
-| ``model.num_critics`` quick | **8** | 64 | measured: 64 critics cost 450–1000 ms per update on one thread (≤ 1,300 updates in 10 min, too few to learn); 8 critics at hidden 256×2: 33 ms per bare update (256×3: 61 ms; 64 × 256×3: 461 ms; same run, quiet core). paper profile keeps 64; smoke uses 4 |
-| ``train.steps`` quick / smoke | 15,000 / 20 | 2.2 M | ~10 min on one CPU thread with sampling and evaluation (umaze seed 0: 584 s) / seconds |
-| ``model.critic_hidden`` / ``actor_hidden`` quick | (256, 256) | (256, 256, 256) | CPU budget: half the per-update time of 256×3, so 15k updates fit in the ~10 min a run gets |
-| ``loss.tau`` quick | 0.05 | 0.005 | budget: a sparse single-goal reward must travel the goal's ~100–300-step horizon through the EMA target; each step of that travel waits ≈ 1/τ updates, so τ = 0.005 needs ≳ 60k updates. At 6k updates with τ = 0.005 MSG did not learn (umaze single-goal ≈ untrained); with τ = 0.05 and 15k updates: 99.5 ± 5.0 (200 episodes, 93.5 % success; seed's MSG umaze 101.1) |
-| ``loss.bc_steps`` quick / smoke | 1,500 / 5 | 50,000 | warm-up scaled with the budget (10 % of the run; the paper's is 2.3 %) |
-| ``model.autocast`` | None (fp32) everywhere | fp32 | bf16 autocast is available ("bf16") but measured 4× slower on this CPU |
-| ``loss.alpha_init`` / ``optim.alpha_lr`` | 1.0 / 3e-4 (quick: 3e-3) | not verifiable (acme SAC defaults) | SAC defaults; at 3e-4 log α moves ≤ 3e-4 per step, too slow for a 15k-step run whose Q-scale is ~0.1–1 |
-| ``optim.actor_lr`` quick | 3e-4 | 3e-5 | measured: at 3e-5 a 4,000-step run's actor stays at its BC init (umaze single-goal −14.5 vs −4.8 untrained) |
-| ``loss.td_weight`` | "uniform" (w ~ U(0,2)) | U(0,2) | "none" gives w ≡ 1 (the authors report no difference) |
-| member reduction | Σ_k of per-member means | per-member losses | each member gets the gradient of a standalone critic; with Adam a 1/K factor would not matter |
-| ``model.goal_dims`` (HER) | [0, 1] (xy) | n/a | eval goals are [gx, gy, 0, 0]; xy matches the success test |
-| ``loss.reward`` / ``terminate_at_goal`` (HER) | "sparse" / True | not verifiable | Q = discounted probability of reaching g; "minus_one" is the alternative |
-| goal mixture (HER) | current 0.1, future 0.6, random 0.3 | not verifiable | configurable via ``sampler.goals.goal.*`` |
-| value target | hand-written y_k | TorchRL TD0 estimator | TD0's estimator takes one next action per sample; MSG needs one per member |
-| distribution | ``TanhGaussian`` (this module) in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian | torchrl 0.15 ``TanhNormal`` evaluates ``(high != 1).any()`` as a Python bool at every construction (a host sync per call on GPU); same math without it |
-| weights init | ``nn.Linear`` default per member (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default; members independent |
-
-Measured with ``quick`` (suite runs, seed 0, 500 episodes per protocol, D4RL-normalised; records in
-results/runs/qrl_maze2d/msg*/): MSG single-goal umaze 94.0 / medium 8.5 / large 74.7 (seed's MSG: 101.1 / 57.0 /
-159.3); MSG + HER single-goal 9.3 / −4.3 / 2.3 and multi-goal 23.5 / 30.5 / 12.8 (seed's: 55.6 / 75.8 / 59.3 and
-27.9 / 99.8 / 44.6). MSG + HER *reaches* goals (umaze: 79–100 % success) but scores low because with
-``terminate_at_goal=True`` its Q carries no reward for staying at the goal, and both protocols count the steps spent
-there — the same ordering as the seed (MSG + HER below MSG on single-goal). 565–680 s per run on one thread.
-
-BC-phase bookkeeping: ``on_step(steps_done)`` keeps a Python flag (no sync per step) mirrored in a buffer that
-``load_state_dict`` restores it from (checkpoint resume).
+| value | paper value | why |
+|---|---|---|
+| ``train.steps = 1,000,000`` (paper) | 2.2 M (D4RL AntMaze) | Maze2D datasets are 1M transitions, so 1M is the suite's paper-scale budget; set 2_200_000 to match. |
+| ``model.num_critics = 8`` (quick; smoke 4; paper keeps 64) | 64 | CPU budget: 64 critics leave too few updates in a ~10-min run on one thread (docs/methods/msg.md). |
+| ``train.steps = 15,000`` (quick) / ``20`` (smoke) | 2.2 M | ~10 min on one CPU thread with sampling and evaluation / seconds. |
+| ``model.critic_hidden = model.actor_hidden = (256, 256)`` (quick) | (256, 256, 256) | CPU budget: half the per-update time of 256 × 3. |
+| ``loss.tau = 0.05`` (quick) | 0.005 | A sparse reward must travel the goal's horizon through the EMA target, too slowly at τ = 0.005 in a short run (docs/methods/msg.md). |
+| ``loss.bc_steps = 1,500`` (quick) / ``5`` (smoke) | 50,000 | Warm-up scaled with the budget (10 % of the run; the paper's is 2.3 %). |
+| ``model.autocast = None`` (fp32, all profiles) | fp32 | bf16 autocast ("bf16") is available but measured slower on this CPU (docs/methods/msg.md). |
+| ``loss.alpha_init = 1.0``, ``optim.alpha_lr = 3e-4`` (quick: 3e-3) | not verifiable (acme SAC defaults) | SAC defaults; at 3e-4 log α moves too slowly for a 15k-step run. |
+| ``optim.actor_lr = 3e-4`` (quick) | 3e-5 | At 3e-5 a short run's actor stays at its BC initialisation (docs/methods/msg.md). |
+| ``loss.td_weight = "uniform"`` (w ~ U(0, 2)) | U(0, 2) | As published; "none" gives w ≡ 1 (the authors report no difference). |
+| member reduction: Σ_k of per-member means | per-member losses | Each member gets the gradient of a standalone critic; with Adam a 1/K factor would not matter. |
+| ``model.goal_dims = [0, 1]`` (xy; HER) | n/a | Eval goals are [gx, gy, 0, 0]; xy matches the success test. |
+| ``loss.reward = "sparse"``, ``loss.terminate_at_goal = True`` (HER) | not verifiable | Q = discounted probability of reaching g; "minus_one" is the alternative. |
+| goal mixture (HER): ``sampler.goals.goal`` current 0.1, future 0.6, random 0.3 | not verifiable | Configurable via ``sampler.goals.goal.*``. |
+| value target: hand-written y_k | TorchRL TD0 estimator | TD0's estimator takes one next action per sample; MSG needs one per member. |
+| distribution: ``TanhGaussian`` (``algos.nets``) in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian | torchrl 0.15 ``TanhNormal`` host-syncs at every construction; same math without it. |
+| weights init: ``nn.Linear`` default per member (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default; members independent. |
 """
 from __future__ import annotations
 

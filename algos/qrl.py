@@ -2,6 +2,11 @@ r"""Quasimetric RL (QRL) — Wang, Torralba, Isola, Zhang, *Optimal Goal-Reachin
 Quasimetric Learning*, ICML 2023 (official code: quasimetric-learning/quasimetric-rl, IQE from
 quasimetric-learning/torch-quasimetric). Offline Maze2D configuration, written as one TorchRL ``LossModule``.
 
+QRL learns a quasimetric value ``d(s, g)`` (the cost-to-go, asymmetric and obeying the triangle inequality by
+construction) by pushing random state pairs apart while a Lagrangian constraint keeps every dataset transition
+within one unit of cost; the actor then minimises ``d`` to the goal through a learned latent dynamics model.
+Diagnoses, ablations and measurements: docs/methods/qrl.md.
+
 The method, top to bottom as this file tells it
 ================================================
 
@@ -29,9 +34,8 @@ The method, top to bottom as this file tells it
    a C kernel (``algos/iqe_kernel.c`` via :mod:`algos.iqe_native`: one pass per row, a branch-free sorting network
    over the D starts shared by all partners, the running max, and the gradient coefficients stored as int8 for the backward);
    other inputs, and machines without a C compiler, use the torch form (:class:`_IntervalUnionLength`, rows in
-   cache-sized chunks). Both equal a brute-force union sweep in the tests. Measured (results/perf.md, one thread,
-   same run, 2026-12-15) forward+backward at (4096, 2048), 64×32: C kernel 127 ms, torch form 513 ms, the
-   endpoint-sort form the official code uses 1,240 ms (9.8× and 2.4×).
+   cache-sized chunks). Both equal a brute-force union sweep in the tests; ``make perf`` times both against the
+   endpoint-sort form the official code uses (results/perf.md).
 2. **Critic** (×2, independent: own encoder, projector, IQE α, dynamics, λ and optimizers).
    ``z = f(s)``, ``z' = f(s')`` (one encoder call), ``d_θ(s, g) = IQE(h(f(s)), h(f(g)))`` with projector ``h``.
    Random goals are the batch's next-state latents rolled by one: ``g_i = s'_{i-1}``.
@@ -73,138 +77,39 @@ Networks (Maze2D, paper): Linear–ReLU MLPs, xavier-uniform weights, zero biase
 encoder 4→1024→1024→1024→256; projector 256→1024→1024→2048 then IQE 64×32; dynamics [256+2]→1024×3→256 (residual);
 actor [4+4]→1024×4→2·2.  Batch 4096, 2·10⁵ gradient steps.
 
-Profiles and every deviation from the paper
-===========================================
-``paper`` is the published configuration exactly. ``quick`` must finish in ~10–15 min on one thread of a 2-core CPU
-and still learn; ``smoke`` runs in seconds and only checks the plumbing. Deviations of ``quick``:
+Profiles and knobs
+==================
+``paper`` is the published configuration exactly. ``quick`` is sized to finish in ~10–15 min on one thread of a
+2-core CPU and still learn; ``smoke`` runs in seconds and only checks the plumbing.
 
-====================  ========================  ==================  ================================================
-quantity              quick                     paper               why
-====================  ========================  ==================  ================================================
-gradient steps        20 000                    200 000             CPU budget (one thread, ~10–15 min target)
-batch size            256                       4 096               CPU budget (a paper step is ~1.2–1.8 TFLOP)
-encoder / dynamics    128×3 hidden, latent 64   1024×3, latent 256  CPU budget; the size the prototype in
-                                                                    measurements.md learned with at 20k steps
-projector, IQE        128×2 → 128 = 8 × 16      1024×2 → 2048 =     CPU budget (the IQE sort dominates small
-                                                64 × 32             configs); prototype's size
-actor                 256×3                     1024×4              CPU budget
-λ_raw lr              1e-2 · 200 000 / steps    1e-2                budget-aware dual ascent (below)
-                      (= 0.1 at 20k)
-actor lr              1e-3                      3e-5                the actor has ~10k steps once the critic is
-                                                                    feasible; 3e-5 · 200k/steps (= 3e-4) left it
-                                                                    behind (below)
-critic lr             2e-3                      5e-4                16× smaller networks, 10× fewer steps; the
-                                                                    prototype's measured working value
-BC weight             0.5                       0.05                the value term alone at 20k steps gave a
-                                                                    policy that fails medium/large (below)
-====================  ========================  ==================  ================================================
+- *Budget-aware rule* (``optim.budget_reference_steps``, ``optim.budget_scaled``): each lr named in
+  ``optim.budget_scaled`` is multiplied by ``max(1, budget_reference_steps / train.steps)`` in ``make_agent``, so
+  the distance Adam can move a parameter in a run (≈ ``lr · steps``) stays the paper's; it follows command-line
+  overrides of ``train.steps`` and reduces to the paper exactly at 200 000 steps. ``quick`` scales ``lambda_lr``
+  only; ``paper`` and ``smoke`` scale nothing.
+- *Opt-in switches* (``OPTIONAL_CONFIG``; settable with ``--set``, left off and out of every profile so existing
+  records keep their config hash): ``loss.push_near_goals`` and ``loss.actor_future_goals`` (above),
+  ``optim.cosine_decay`` (lrs that decay to 0 over ``train.steps``), ``model.iqe_fixed_alpha`` (hold the IQE
+  max-mean mix α at a value instead of learning it).
+- ``model.bf16`` (autocast; the IQE stays float32): off in every profile; not safe to switch on as it stands
+  (docs/methods/qrl.md). ``GCRL_IQE_KERNEL`` (environment): ``auto`` | ``native`` | ``torch`` IQE form.
 
-Measured with ``quick`` (the suite's 1M-step datasets, 500 evaluation episodes per protocol, D4RL-normalised,
-``python -m bench sweep --suite qrl_maze2d --profile quick --seeds 3 --methods qrl``; records in
-results/runs/qrl_maze2d/qrl/), seeds 0 / 1 / 2:
+Deviations
+==========
 
-=========  ==========================  =========================  ==================================
-maze       single-goal                 multi-goal                 GCBC quick (single / multi, 3 seeds)
-=========  ==========================  =========================  ==================================
-umaze      109.2 / −13.5 / 16.3        146.7 / 113.0 / 99.1       121.0 ± 19.0 / 144.7 ± 2.2
-medium     88.7 / 157.0 / 166.5        125.5 / 128.7 / 123.1      137.3 ± 14.2 / 158.8 ± 1.5
-large      2.2 / 5.7 / 9.9             119.3 / 133.7 / 119.8      94.6 ± 81.2 / 174.4 ± 0.7
-=========  ==========================  =========================  ==================================
-
-The dual and the critic's geometry converge: in every run λ rose to ≈ 165–170 and the constraint was met
-(violation ≤ 0) from ≈ 11k steps. With the previous quick actor (lr 3e-4 by the budget rule, BC 0.05) medium and large
-scored ≈ −5 / 22 (seed 0); the prototype's actor settings (lr 1e-3, BC 0.5) give the numbers above: QRL quick ties
-GCBC on medium single-goal, loses elsewhere, and does not yet show the value-method advantage on goals that must be
-held. Run wall time 770–920 s on one thread (two runs side by side).
-
-*Why single-goal fails at this budget (diagnosis, umaze seed 1, scripts and numbers in the issue-3 note).*
-(1) The critic's *position* geometry is right: along the top corridor d(s, g) with zero velocity grows monotonically
-with the geodesic (0 at the goal, 28 at the corridor's middle, 65 at its end, 130–200 in the bottom corridor), and it
-is directed: d(s, s') ≈ 1.1 vs d(s', s) ≈ 2.0 on dataset transitions, 23 vs 39–46 for states 20 steps apart.
-(2) Its *velocity* geometry is not: in the corridor's middle critic 0 gives d = 18.8 for vx = +3 (moving away from
-the goal) and 31.4 for vx = −3 (towards it); critic 1 is flat-to-inverted. The one-step greedy action over the
-*true* next states (MuJoCo, 5×5 action grid) agrees with the noise-free expert's direction only at mean cosine
-0.49–0.57 over 300 dataset states (0.23–0.59 through the latent dynamics), at 5k–20k steps and with critic lr 5e-4
-or 2e-3 alike. The deterministic policy follows the critic: it drives to the wrong end of the goal's corridor and
-pushes into the corner. (3) The actor is not the lever: the critic does not depend on the actor, so actor variants
-train against the identical critic, and none of them holds the goal at 20k steps: value goals that include future
-states (``loss.actor_future_goals``, the official code's online default) −17.3, cosine-decayed actor and critic lrs
-(``optim.cosine_decay``) 0.4 at 15k, baseline −12.3 (200 episodes). Evaluating with the sample mean of the
-tanh-Gaussian instead of ``tanh(μ)`` helps a BC-only actor (50 vs 19) but not the trained one (−2.6 vs −12.3); the
-official argmax-of-100-samples "mode" is no better (−14.2). On large every seed's single-goal score collapses
-between 15k and 20k (seeds 0/1/2: 20 / 114 / 77 → 2 / 6 / 10); with the actor lr cosine-decayed to 0 it still does
-(seed 2: 108 at 10k, 47 at 15k, 15 at 20k, while λ keeps rising 287 → 344 → 348), so the actor follows a critic
-that is still changing; at 40k steps (λ flat at ≈ 350 from 20k) it keeps swinging (50-episode points 21 / 13 / 32 /
-15 / 21 / 3 / 48 / 2 every 5k; 6.8 at the end), so more steps alone do not fix it. *Correction (session 5):* that
-"collapse" compares 50-episode curve points with the 500-episode final, and the curve's 50 single-goal starts are the
-final evaluation's first 50, which are easier on large: in the same final evaluations the first 50 episodes score
-15.1 / 15.1 / 20.9 (seeds 0/1/2) against 2.2 / 5.7 / 9.9 over all 500. A run stopped at 15k steps (seed 1, λ lr kept at
-the 20k value) scored −0.3 over 500 episodes (first 50: 5.1), so large single-goal is poor at 15k as at 20k. (4) BC alone with this actor (clipped tanh-Gaussian,
-geometric future goals, 20k steps) scores 19 (tanh(μ)) where Gaussian GCBC scores 121: 36 % of the dataset's actions
-sit on the ±1 clip, the fitted pre-tanh std is ≈ 2.3, so the BC term is no GCBC-strength safety net. (5) Single-goal
-scores swing between checkpoints for every seed (seed 0: 77 at 10k, −14 at 15k, 109 at 20k; 50 episodes each) and for
-GCBC too (large seed 1: 128 → 2 → 2), so one final checkpoint per run is a noisy estimate for all methods.
-(6) On large the *position* geometry has shortcuts through walls, and that is what the policy falls into. Probe
-(critic-only runs, large seed 0; cell centres at zero velocity, ``d`` = max over the two critics): Spearman with the
-cell-BFS geodesic over all 46·45 cell pairs is 0.92–0.94 throughout, but greedy descent over neighbouring cells reaches
-the goal for only 65–79 % of (start, goal) pairs, and for D4RL's evaluation goal from 4–26 of the 46 cells (2.5k…20k:
-26 26 4 8 4 8 26 26). The traps sit next to the goal across a wall: the cell above it (geodesic 4 cells) gets d = 50,
-below both its neighbours (75, 69); the cell three to its left across a wall (geodesic 7) gets 92. Rolled out at 20k,
-3 of 50 episodes reach the goal (those starting ≤ 18 steps away; they then hold it 98 % of the time); the other 47 stop
-against walls 2.5–4 units from it. Measured against that probe (at 7.5k–12.5k steps unless noted): a 256-wide critic
-(1.8× the cost) 0.70–0.77 and 25–26/46, no gain; 8 random goals per state (more random pairs) 0.76–0.80, no lasting
-gain; 64 random Fourier input features (σ = 2) worse (Spearman ≈ 0.8, descent 0.37–0.54); cosine-decayed critic and
-actor lrs (``optim.cosine_decay``) 10.6 at 20k in the rollout score, with BC on uniform future goals 7.8. The one
-that moves it is the near-pair push (``loss.push_near_goals = 16``): descent 0.81 / 0.84 / 0.835 at 7.5k / 10k /
-12.5k (baseline 0.77 / 0.74 / 0.72), the evaluation goal reached from 19 / 46 / 38 of 46 cells (baseline 4 / 8 / 4),
-Spearman 0.943–0.954; four near goals instead of 16 did not. But the better probe did not become a better policy: full
-quick runs with it on large (results/ablations/qrl_push_near_goals/, 500 episodes) score 31.6 / 2.2 / 3.3 single-goal on
-seeds 0 / 1 / 2 (recipe QRL 2.2 / 5.7 / 9.9, GCBC 151.7 / 1.7 / 130.5) and 113.7 / 127.5 / 89.6 multi-goal, at 2.3× the wall time (1,861–1,887
-s, torch-form IQE; with the C kernel its update costs 1.33× the plain one, results/perf.md). So it stays an opt-in switch, off in every profile. The policy's failures track the critic's remaining traps
-exactly: with the switch at a 10k-step budget (seed 0, 22.0 single-goal over 200 episodes) greedy cell descent reaches
-the evaluation goal from 37 of 46 cells with local minima left at cells (3, 8), (1, 6), (7, 1), and 10 of 50
-rolled-out episodes end in the (3, 8) trap, 3 more against the wall above the goal. What is left: greedy descent still fails for 16–19 % of cell
-pairs at 10k–12.5k steps, and one-step greedy action selection through the latent dynamics is more fragile than cell
-descent (velocity, diagnosis (2)); the next candidates are the eval-time action (sample mean vs ``tanh(μ)``, (3)) and
-a critic trained to a converged geometry (paper widths, a GPU) before the actor.
-(7) The learned max-mean α saturates: in every quick run both critics' α climbs from 0.27 to ≥ 0.99 by 10–15k steps,
-so with 8 components (the paper has 64) ``d`` becomes a pure max and the actor's gradient flows through one component.
-Holding α at its initial value (``model.iqe_fixed_alpha = 0.269``; results/ablations/qrl_fixed_alpha/) lifts large on
-every seed: multi-goal 157.2 / 140.4 / 154.0 (recipe 119.3 / 133.7 / 119.8), single-goal 77.5 / 2.8 / 18.9 (recipe
-2.2 / 5.7 / 9.9). GCBC stays ahead (94.6 / 174.4), and medium and umaze get worse (medium single-goal 19.8 / 97.3 against 88.7 /
-157.0 on seeds 0 / 1; umaze seed 1 multi-goal 72.8 against 113.0).
-``loss.actor_future_goals``, ``optim.cosine_decay``, ``loss.push_near_goals`` and ``model.iqe_fixed_alpha`` stay available as opt-in switches
-(``OPTIONAL_CONFIG``, settable from the command line); every profile leaves them off and out, so existing records keep
-their config hash.
-
-*Budget-aware rule for λ and the actor.* Adam moves a parameter by about ``lr`` per step whatever the gradient's
-scale, so the distance ``λ_raw`` (and the actor's weights) can travel in a run is ``≈ lr · steps``. The published
-schedule gives the dual variable a travel of ``1e-2 · 2·10⁵ = 2000`` (λ needs ≈ 100–370 on these mazes, see
-measurements.md); at 20k steps the same lr gives 200 and the constraint is still violated at the end. Keeping the
-*travel* ``lr · steps`` equal to the paper's (``optim.budget_reference_steps = 200 000``, applied to the lrs listed in
-``optim.budget_scaled``) restores the dual dynamics at any budget and reduces to the paper exactly when
-``steps = 200 000``. The factor ``max(1, reference / steps)`` is computed from ``train.steps`` in ``make_agent``, so
-it follows command-line overrides of the step count. The critic lr is not scaled by this rule (it would give 5e-3;
-untested here); it takes the value measurements.md's prototype trained with at 20k steps.
-``smoke`` (widths 32, latent 16, IQE 4×8, batch 64, 30 steps) is not meant to learn and applies no scaling.
-
-*Precision.* ``model.bf16`` (autocast; the IQE stays float32) is off in every profile. Its speed depends on the CPU:
-on a Xeon with AMX-BF16 (2026-12-15, results/perf.md) the paper-config update took 3.8 s against 11.4 s in fp32
-(3.0×; 1.9× at paper widths with batch 256, 1.2× at the quick size); on the earlier machine without AMX it was 0.5–0.9×
-fp32. It is not safe to switch on as it stands: a critic-only run on large (seed 0, quick sizes) with ``model.bf16``
-reached Spearman 0.75 against the cell geodesic and greedy-descent success 0.34–0.38 at 2.5k–7.5k steps, where fp32
-reached 0.92–0.93 and 0.65–0.77; its local distances sat at exactly zero violation (all ≤ 1) while the push stalled.
-A likely cause: the projector's outputs reach the float32 IQE already rounded to bf16 (8 significant bits). On a trained
-fp32 critic (large, 20k) the coordinates have median |p| 9.4 but reach 197 (p99) and 315, where bf16's rounding error
-reaches 1.0, the size of the unit step the constraint measures.
-
-Other implementation choices (all profiles): projections ``h(z), h(z'), h(ẑ')`` are computed once per critic and
-reused by the push, constraint, dynamics and actor terms (the official code re-projects for each term; values are
-identical); the random-goal and local distances share one sort of ``h(z)``'s interval starts and the two dynamics
-directions run as one batched IQE call; the IQE is computed in float32 also under bf16 autocast; in the loss the
-actor's reparameterised sample is drawn as ``tanh(μ + σ·ξ)`` directly from the actor's ``(μ, σ)`` (the same
-distribution as TorchRL's ``TanhNormal``, whose constructor checks bounds with a host sync); the official evaluation
-"mode" (argmax of log-density over 100 samples) is replaced by TorchRL's deterministic ``tanh(μ)``.
+| value | paper value | why |
+|---|---|---|
+| ``train.steps = 20,000`` (quick) | 200,000 | CPU budget (one thread, ~10–15 min per run). |
+| ``train.batch_size = 256`` (quick) | 4,096 | CPU budget (a paper step is ~1.2–1.8 TFLOP). |
+| ``model.encoder = model.dynamics = [128, 128, 128]``, ``model.latent_dim = 64`` (quick) | 1024 × 3, latent 256 | CPU budget; the size a planning prototype learned with at 20k steps (docs/methods/qrl.md). |
+| ``model.projector = [128, 128]``, ``model.iqe_components = 8``, ``model.iqe_dim_per_component = 16`` (quick) | 1024 × 2 → 2048 = 64 × 32 | CPU budget (the IQE sort dominates small configs); the prototype's size. |
+| ``model.actor = [256, 256, 256]`` (quick) | 1024 × 4 | CPU budget. |
+| ``optim.lambda_lr = 1e-2 · 200,000 / train.steps`` (= 0.1 at 20k; quick) | 1e-2 | Budget-aware dual ascent (Profiles and knobs), so λ can reach the values the constraint needs. |
+| ``optim.actor_lr = 1e-3`` (quick) | 3e-5 | The actor has ~10k steps once the critic is feasible, and the budget-scaled 3e-4 left it behind (docs/methods/qrl.md). |
+| ``optim.critic_lr = 2e-3`` (quick) | 5e-4 | 16× smaller networks and 10× fewer steps; the prototype's working value, not budget-scaled. |
+| ``loss.bc_weight = 0.5`` (quick) | 0.05 | At 20k steps the value term alone gave a policy that fails medium / large (docs/methods/qrl.md). |
+| smoke: ``train.steps = 30``, ``train.batch_size = 64``, widths 32, latent 16, IQE 4 × 8, no budget scaling | the paper configuration | Plumbing check in seconds, not meant to learn. |
+| evaluation action: TorchRL's deterministic ``tanh(μ)`` (all profiles) | official code: argmax of the log-density over 100 samples | The official "mode" scored no better here (docs/methods/qrl.md). |
 """
 from __future__ import annotations
 

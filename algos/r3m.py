@@ -15,17 +15,20 @@ Per sample: three frames of one video at t0 < t1 < t2; with S(x, y) = −‖φ(x
 (:mod:`algos.vip`), so the two representations differ only by their objective.
 Sampling here: t0 < t1 < t2 three distinct frame indices drawn uniformly from one video.
 
-Deviations from the paper, each a config value where it is one:
+Profiles: as :mod:`algos.vip` (``paper`` keeps the published embedding width and step counts; ``quick`` / ``smoke``
+shrink widths and step counts). Knobs: ``repr.*`` (steps, batch, lr, ``embed_dim``, ``num_negatives``, L1/L2
+weights, crop scale) and ``policy.*`` (VIP's policies). Measurements: docs/methods/r3m.md.
 
-No language term ("R3M without language", above), and VIP's small conv encoder on 64-px renders and our simulated
-Fetch corpus instead of ResNet50 on Ego4D, in all profiles. ``quick`` / ``smoke`` shrink widths and step counts as
-:mod:`algos.vip` does:
+Deviations:
 
-| value | paper | quick | smoke | why |
-|---|---|---|---|---|
-| repr.steps | 2,000,000 | 4,000 | 200 | CPU: one seed of the VIP suite in ~30–40 min on one thread |
-| repr.embed_dim | 1024 | 128 | 32 | CPU |
-| policy.steps | 20,000 | 5,000 | 100 | CPU |
+| value | paper value | why |
+|---|---|---|
+| no language term: "R3M without language" (all profiles) | time contrast + video–language alignment + L1/L2 | Our corpus has no language annotations. |
+| encoder: VIP's small conv net on 64-px renders (all profiles) | ResNet50 | 2-core CPU budget. |
+| pre-training corpus: our simulated Fetch videos (all profiles) | Ego4D | 2-core CPU budget; the suite's tasks are simulated Fetch scenes. |
+| ``repr.steps = 4,000`` (quick) / ``200`` (smoke) | 2,000,000 | CPU budget: one seed of the VIP suite on one thread (docs/methods/vip.md). |
+| ``repr.embed_dim = 128`` (quick) / ``32`` (smoke) | 1024 | CPU budget. |
+| ``policy.steps = 5,000`` (quick) / ``100`` (smoke) | 20,000 | CPU budget. |
 """
 from __future__ import annotations
 

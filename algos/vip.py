@@ -1,6 +1,10 @@
 """VIP — Value-Implicit Pre-training (Ma et al., ICLR 2023; facebookresearch/vip: vip/trainer.py), and the
 few-shot offline policies built on it (VIP-RWR, VIP-BC, Scratch-BC).
 
+VIP pre-trains a visual embedding on action-free videos so that the negated distance to a goal frame's embedding is
+a goal-conditioned value (a dual, "implicit" value objective with a reward of −1 per step); the few-shot policies
+then regress demonstration actions on the frozen embedding, weighted by the value's improvement.
+
 **Representation.** An image encoder φ (here a Nature-DQN-style conv net on 64-px frames) is trained on action-free
 videos. Each sample is one video's sub-trajectory: start frame o_0, goal g = a later frame (index ``end``), o_t with
 t uniform in [start, end) and o_{t+1}. With d(x) = ‖φ(x) − φ(g)‖₂ (the value is V = −d), γ = 0.98 and reward −1 at
@@ -33,25 +37,22 @@ with the goal embedding φ(g) the mean of the task's goal images' embeddings. τ
 
 :class:`VIPRewardTransform` is the VIP reward as a TorchRL transform: goal embedding at reset, reward d(o) − d(o').
 
-Deviations from the paper, each a config value where it is one:
+Profiles: ``paper`` keeps the published embedding width, optimiser and step counts; ``quick`` shrinks widths and
+step counts for one seed of the whole VIP suite in ~30–40 min on one CPU thread; ``smoke`` runs in seconds. Knobs:
+``repr.*`` (pre-training: steps, ``indomain_steps``, batch, lr, ``embed_dim``, γ, negatives, L1/L2 weights, crop
+scale) and ``policy.*`` (steps, widths, lr, batch, τ, ``tau_with_failures``). Measurements: docs/methods/vip.md.
 
-A small conv encoder on 64-px renders instead of ResNet50 on 224-px frames, and our own simulated corpus instead of
-Ego4D, in all profiles (a 2-core CPU budget; ``paper`` keeps the published embedding width, optimiser and step
-counts). ``quick`` / ``smoke`` also shrink widths and step counts:
+Deviations:
 
-| value | paper | quick | smoke | why |
-|---|---|---|---|---|
-| repr.steps (corpus VIP; R3M alike) | 2,000,000 | 4,000 | 200 | CPU: ~3.5 min on one thread |
-| repr.indomain_steps (In-Domain VIP) | = repr.steps | 2,000 | = repr.steps | CPU: 4 tasks per seed, 20–30 videos |
-| repr.embed_dim | 1024 | 128 | 32 | CPU |
-| policy.steps | 20,000 | 5,000 | 100 | CPU |
-
-``quick`` is sized so that one seed of the whole VIP suite (7 methods × 4 tasks: 1 corpus VIP + 1 corpus R3M +
-4 in-domain VIP pre-trainings, 28 policy fits and evaluations) should take about 30–40 min on one thread. That is
-an estimate from measured pieces, not an end-to-end timing: ~52 ms per pre-training step (≈ 13 min for the six
-pre-trainings), ~7 s per wave of 10 evaluation episodes (≈ 12 min for 28 × 50 episodes), and the policy fits
-(Scratch-BC's end-to-end conv fit the largest, estimated at ≈ 1 min per task).
-The authors' ``log(1e-8 + mean(exp(·)))`` is computed here as logsumexp − log N (no 1e-8: equal to ~1e-8 relative).
+| value | paper value | why |
+|---|---|---|
+| encoder: Nature-DQN-style conv net on 64-px renders (all profiles) | ResNet50 on 224-px frames | 2-core CPU budget. |
+| pre-training corpus: our own simulated Fetch videos (all profiles) | Ego4D | 2-core CPU budget; the suite's tasks are simulated Fetch scenes. |
+| ``repr.steps = 4,000`` (quick) / ``200`` (smoke), corpus VIP (R3M alike) | 2,000,000 | CPU budget (docs/methods/vip.md). |
+| ``repr.indomain_steps = 2,000`` (quick; paper and smoke: = ``repr.steps``), In-Domain VIP | = ``repr.steps`` | CPU budget: 4 tasks per seed, 20–30 videos each. |
+| ``repr.embed_dim = 128`` (quick) / ``32`` (smoke) | 1024 | CPU budget. |
+| ``policy.steps = 5,000`` (quick) / ``100`` (smoke) | 20,000 | CPU budget. |
+| "log E" as logsumexp − log N (all profiles) | authors' ``log(1e-8 + mean(exp(·)))`` | No 1e-8 term: the two agree to ~1e-8 relative. |
 """
 from __future__ import annotations
 

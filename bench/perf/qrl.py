@@ -2,7 +2,7 @@
 
 ``run(quick) -> list[dict]``; one row per measurement with the median time, steps/s, analytic matmul GFLOP per step,
 achieved GFLOP/s and the fraction of the fp32 GEMM peak measured in the same run (a 4096² matmul). The official
-code's timings on this machine (docs: /work/shared/reference/measurements.md, 2 threads, quiet machine) are quoted in
+code's timings on this machine (quasimetric-rl @ 0a611a4 timed here; 2 threads, quiet machine) are quoted in
 ``official_ms`` for the ≥ 2× target; the IQE comparison runs both implementations here, in the same process.
 
     python -m bench.perf.qrl [--quick] [--threads N] [--json out.json]
@@ -22,8 +22,8 @@ from algos import qrl
 from bench.perf.common import gemm_peak_gflops, median_ms
 from bench.train import update
 
-# official quasimetric-rl @ 0a611a4 step times on this machine (measurements.md; 2 threads, quiet machine)
-# measurements.md's anchors for the official code on this machine (none was taken at the quick profile's size)
+# anchors: the official quasimetric-rl code @ 0a611a4 (torchqmet IQE), one full training step timed on this machine
+# (2 threads, quiet machine); paper_b4096 was estimated, not timed directly; none was taken at the quick profile's size
 OFFICIAL_MS = {"paper_b4096": 14_000.0, "paper_b256": 815.0, "reduced_b256": 120.0, "quick_b256": None,
                "iqe_4096x2048": 728.0}
 
