@@ -48,7 +48,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from algos.nets import ActorNet, EnsembleMLP, TanhGaussian, _autocast, _goal_index, make_actor, resolve_impl
-from bench.agent import Agent
+from bench.core.agent import Agent
 
 
 class ContrastiveCritic(nn.Module):

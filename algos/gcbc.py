@@ -29,7 +29,7 @@ from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 from torchrl.objectives import BCLoss
 
-from bench.agent import Agent
+from bench.core.agent import Agent
 
 _GOALS = {"goal": {"kind": "future_uniform"}}
 

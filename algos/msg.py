@@ -83,7 +83,7 @@ from torchrl.objectives.utils import SoftUpdate
 from algos.nets import (  # noqa: F401  (re-exported: tests and callers use algos.msg.<name>)
     ENSEMBLE_IMPL_BY_DEVICE, ActorNet, EnsembleMLP, TanhGaussian, _autocast, _goal_index, make_actor, resolve_impl,
 )
-from bench.agent import Agent
+from bench.core.agent import Agent
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -127,7 +127,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import LossModule
 
 from algos import iqe_native
-from bench.agent import Agent
+from bench.core.agent import Agent
 
 # ----------------------------------------------------------------------------------------------------------------------
 # 1. The Interval Quasimetric Embedding

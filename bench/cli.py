@@ -8,8 +8,8 @@ from pathlib import Path
 
 
 def _cmd_build(args) -> int:
-    from bench import datasets
-    from bench.config import check_profile
+    from bench.core.config import check_profile
+    from bench.tasks.maze2d import datasets
 
     mazes = args.maze or ["umaze", "medium", "large"]
     for maze in mazes:
@@ -27,12 +27,13 @@ def _cmd_build(args) -> int:
 
 
 def _cmd_train(args) -> int:
-    from bench import config, datasets, train
+    from bench.experiments import maze2d
+    from bench.tasks.maze2d import datasets
 
-    cfg = config.resolve(args.algo, args.maze, args.profile, args.seed, args.set or [])
+    cfg = maze2d.resolve(args.algo, args.maze, args.profile, args.seed, args.set or [])
     datasets.ensure(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]), root=cfg["dataset"]["root"])
     out = Path(args.out) if args.out else Path("results/scratch") / f"{args.algo}-{args.maze}-{args.profile}-seed{args.seed}.json"
-    record = train.run(cfg, out, quiet=args.quiet)
+    record = maze2d.run(cfg, out, quiet=args.quiet)
     summary = {p: {k: v for k, v in m.items() if not isinstance(v, list)} for p, m in record["metrics"].items()}
     print(json.dumps({"status": record["status"], "record": str(out), "failure": record["failure"],
                       "wall_time_s": round(record["wall_time_s"], 1), "metrics": summary}, indent=1))
@@ -41,8 +42,8 @@ def _cmd_train(args) -> int:
 
 def _cmd_list(args) -> int:
     import algos
-    from bench.mazes import MAZES
-    from bench.evaluate import PROTOCOLS
+    from bench.tasks.maze2d.evaluate import PROTOCOLS
+    from bench.tasks.maze2d.mazes import MAZES
 
     print("algorithms:", ", ".join(algos.ALGORITHMS))
     print("mazes:", ", ".join(MAZES))
@@ -86,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     listing.set_defaults(func=_cmd_list)
 
     try:
-        from bench import runner
+        from bench.suites import runner
 
         sweep = sub.add_parser("sweep", help="run a suite over seeds (resumable) and write its report")
         runner.add_arguments(sweep)
@@ -94,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     except ImportError:
         pass
     try:
-        from bench import report
+        from bench.report import build as report
 
         rep = sub.add_parser("report", help="regenerate a suite's CSV + Markdown report from its records")
         report.add_arguments(rep)
@@ -121,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {message}", file=sys.stderr)
         return 2
     except Exception as error:
-        from bench.datasets import DatasetError
+        from bench.tasks.maze2d.datasets import DatasetError
 
         if isinstance(error, DatasetError):
             print(f"error: {error}", file=sys.stderr)

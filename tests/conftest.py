@@ -8,7 +8,7 @@ import torch
 
 torch.set_num_threads(1)
 
-SMOKE_SIZE = 30_000  # = bench.datasets.PROFILE_SIZES["smoke"]
+SMOKE_SIZE = 30_000  # = bench.tasks.maze2d.datasets.PROFILE_SIZES["smoke"]
 
 
 @pytest.fixture(scope="session")
@@ -26,7 +26,7 @@ def datasets_root(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def umaze_name(datasets_root):
-    from bench import datasets
+    from bench.tasks.maze2d import datasets
 
     datasets.build("umaze", SMOKE_SIZE, seed=0, root=datasets_root, reference_episodes=20, force=True, quiet=True)
     return datasets.dataset_name("umaze", SMOKE_SIZE, 0)
@@ -35,6 +35,6 @@ def umaze_name(datasets_root):
 @pytest.fixture(scope="session")
 def umaze_data(umaze_name, datasets_root):
     """The flat transition TensorDict (docs/interfaces.md) of a 30k-step umaze dataset."""
-    from bench import datasets
+    from bench.tasks.maze2d import datasets
 
     return datasets.load(umaze_name, root=datasets_root)

@@ -183,13 +183,12 @@ def test_critic_ranks_nearer_future_states_higher_on_a_chain():
 @pytest.mark.slow
 def test_crl_learns_on_tiny_maze_beats_untrained(umaze_name, tmp_path: Path):
     """The quick profile (shortened) on the session's 30k-step umaze dataset beats the untrained policy."""
-    config = pytest.importorskip("bench.config")
-    train = pytest.importorskip("bench.train")
+    from bench.experiments import maze2d
     common = ["dataset.size=30000", "eval.episodes=100"]
-    cfg = config.resolve("crl", "umaze", "quick", 0, common + ["train.steps=8000", "train.eval_every=0"])
-    rec = train.run(cfg, tmp_path / "crl.json", quiet=True)
-    cfg0 = config.resolve("crl", "umaze", "quick", 0, common + ["train.steps=0", "train.eval_every=0"])
-    rec0 = train.run(cfg0, tmp_path / "crl0.json", quiet=True)
+    cfg = maze2d.resolve("crl", "umaze", "quick", 0, common + ["train.steps=8000", "train.eval_every=0"])
+    rec = maze2d.run(cfg, tmp_path / "crl.json", quiet=True)
+    cfg0 = maze2d.resolve("crl", "umaze", "quick", 0, common + ["train.steps=0", "train.eval_every=0"])
+    rec0 = maze2d.run(cfg0, tmp_path / "crl0.json", quiet=True)
     assert rec["status"] == "ok", rec.get("failure")
     trained = rec["metrics"]["multi_goal"]["normalized_d4rl"]
     untrained = rec0["metrics"]["multi_goal"]["normalized_d4rl"]

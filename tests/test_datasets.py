@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from bench import datasets
-from bench.mazes import SUCCESS_RADIUS, get_maze
+from bench.tasks.maze2d import datasets
+from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, get_maze
 
 
 def test_same_seed_same_bytes_other_seed_other_data(tmp_path):

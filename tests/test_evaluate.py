@@ -4,9 +4,9 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from bench import evaluate
-from bench.envs import PointMazeBatchEnv, Task
-from bench.mazes import get_maze
+from bench.tasks.maze2d import evaluate
+from bench.tasks.maze2d.envs import PointMazeBatchEnv, Task
+from bench.tasks.maze2d.mazes import get_maze
 
 # Measured with 20 episodes, seed 0 (100-episode means: expert 138.7 / 159.5 / 212.8 single-goal, 152 / 167 / 222
 # multi-goal; random within ±10): thresholds sit ~10 % under the expert and well above random.

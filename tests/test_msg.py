@@ -290,7 +290,7 @@ def _walk_dataset(n_episodes=12, length=40, seed=0):
 
 @pytest.mark.parametrize("reward", ["sparse", "minus_one"])
 def test_her_rewards_equal_success_test_on_relabelled_goals(reward):
-    replay = pytest.importorskip("bench.replay")
+    from bench.tasks.maze2d import replay
     data = _walk_dataset()
     goals = msg.HER_PROFILES["quick"]["sampler"]["goals"]
     sampler = replay.GoalConditionedSampler(data, goals, batch_size=512, seed=0)
@@ -378,13 +378,12 @@ def test_a_few_updates_run_and_stay_finite():
 @pytest.mark.parametrize("algo,protocol", [("msg", "single_goal"), ("msg_her", "multi_goal")])
 def test_learns_on_tiny_maze_beats_untrained(algo, protocol, umaze_name, tmp_path: Path):
     """The quick profile (shortened) on the session's 30k-step umaze dataset beats the untrained policy."""
-    config = pytest.importorskip("bench.config")
-    train = pytest.importorskip("bench.train")
+    from bench.experiments import maze2d
     common = ["dataset.size=30000", "eval.episodes=100"]
-    cfg = config.resolve(algo, "umaze", "quick", 0, common + ["train.steps=5000", "train.eval_every=0"])
-    rec = train.run(cfg, tmp_path / f"{algo}.json", quiet=True)
-    cfg0 = config.resolve(algo, "umaze", "quick", 0, common + ["train.steps=0", "train.eval_every=0"])
-    rec0 = train.run(cfg0, tmp_path / f"{algo}0.json", quiet=True)
+    cfg = maze2d.resolve(algo, "umaze", "quick", 0, common + ["train.steps=5000", "train.eval_every=0"])
+    rec = maze2d.run(cfg, tmp_path / f"{algo}.json", quiet=True)
+    cfg0 = maze2d.resolve(algo, "umaze", "quick", 0, common + ["train.steps=0", "train.eval_every=0"])
+    rec0 = maze2d.run(cfg0, tmp_path / f"{algo}0.json", quiet=True)
     assert rec["status"] == "ok", rec.get("failure")
     trained = rec["metrics"][protocol]["normalized_d4rl"]
     untrained = rec0["metrics"][protocol]["normalized_d4rl"]

@@ -17,7 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TanhNormal
 
 from algos import iqe_native, qrl
-from bench.train import update
+from bench.core.loop import update
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -305,7 +305,7 @@ def test_gradient_routing_between_terms():
 def test_loss_equals_a_straightforward_implementation():
     """Every loss term equals the official computation structure (projector re-applied per distance, endpoint-sort
     IQE through plain autograd, separate actor calls): reused projections and the custom IQE change nothing."""
-    perf = pytest.importorskip("bench.perf.qrl")
+    from bench.perf import qrl as perf
     torch.manual_seed(0)
     agent = qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu")
     for _ in range(3):
@@ -432,21 +432,21 @@ def test_push_near_goals_adds_the_input_space_nearest_pairs():
 def test_opt_in_switches_are_settable_but_absent_from_every_profile():
     """``OPTIONAL_CONFIG`` keys can be set from the command line; no profile lists them, so a run without them keeps
     the config hash its record was written with; a misspelt key still fails and names the valid ones."""
-    from bench import config
-    from bench.records import config_hash
+    from bench.experiments import maze2d
+    from bench.core.records import config_hash
 
     for dotted in qrl.OPTIONAL_CONFIG:
         section, key = dotted.split(".")
         assert all(key not in prof[section] for prof in qrl.PROFILES.values())
-    plain = config.resolve("qrl", "umaze", "quick", 0)
-    assert config_hash(plain) == config_hash(config.resolve("qrl", "umaze", "quick", 0, []))
-    cfg = config.resolve("qrl", "umaze", "quick", 0, ["loss.push_near_goals=16", 'optim.cosine_decay=["actor_lr"]'])
+    plain = maze2d.resolve("qrl", "umaze", "quick", 0)
+    assert config_hash(plain) == config_hash(maze2d.resolve("qrl", "umaze", "quick", 0, []))
+    cfg = maze2d.resolve("qrl", "umaze", "quick", 0, ["loss.push_near_goals=16", 'optim.cosine_decay=["actor_lr"]'])
     assert cfg["loss"]["push_near_goals"] == 16 and cfg["optim"]["cosine_decay"] == ["actor_lr"]
     assert config_hash(cfg) != config_hash(plain)
     with pytest.raises(KeyError, match="valid: .*push_near_goals"):
-        config.resolve("qrl", "umaze", "quick", 0, ["loss.push_near=16"])
+        maze2d.resolve("qrl", "umaze", "quick", 0, ["loss.push_near=16"])
     with pytest.raises(KeyError, match="'loss' is not in <top>"):
-        config.resolve("gcbc", "umaze", "quick", 0, ["loss.push_near_goals=16"])  # QRL's switches only
+        maze2d.resolve("gcbc", "umaze", "quick", 0, ["loss.push_near_goals=16"])  # QRL's switches only
 
 
 def test_fixed_alpha_holds_the_maxmean_mix_and_is_not_trained():
@@ -595,13 +595,13 @@ def test_critic_recovers_shortest_paths_on_a_directed_graph_long():
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# maze checks (fixtures from tests/conftest.py: a real 30k-step umaze dataset; bench.train / bench.config)
+# maze checks (fixtures from tests/conftest.py: a real 30k-step umaze dataset; bench.experiments.maze2d / bench.core.config)
 # ----------------------------------------------------------------------------------------------------------------------
 
 def test_learned_distance_tracks_maze_geodesic(umaze_data):
     """Critic-only training with the real sampler on umaze: d(s, g) orders state pairs like cell-BFS distance."""
-    replay = pytest.importorskip("bench.replay")
-    mazes = pytest.importorskip("bench.mazes")
+    from bench.tasks.maze2d import replay
+    from bench.tasks.maze2d import mazes
     torch.manual_seed(0)
     cfg = _smoke_cfg()
     cfg["model"].update({"num_critics": 1, "encoder": [128, 128], "latent_dim": 64, "projector": [128],
@@ -636,19 +636,18 @@ def test_qrl_smoke_run_beats_random(umaze_name, tmp_path: Path):
     """A shortened quick-profile run on the session's umaze dataset beats the untrained (centred) policy and the
     uniform-random one on multi-goal. Measured (2026-12-15, 2,000 steps, 100 episodes): 65.1 ± 9.0 (seed 0; 1,500
     steps: 59.0 / 60.0 for seeds 1 / 2) against −17.3 untrained; ~60–85 s on one thread."""
-    config = pytest.importorskip("bench.config")
-    train = pytest.importorskip("bench.train")
+    from bench.experiments import maze2d
     common = ["dataset.size=30000", "eval.episodes=100", "train.eval_every=0", 'eval.protocols=["multi_goal"]']
-    cfg = config.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=2000"])
-    rec = train.run(cfg, tmp_path / "qrl.json", quiet=True)
-    cfg0 = config.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=0"])
-    rec0 = train.run(cfg0, tmp_path / "qrl0.json", quiet=True)
+    cfg = maze2d.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=2000"])
+    rec = maze2d.run(cfg, tmp_path / "qrl.json", quiet=True)
+    cfg0 = maze2d.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=0"])
+    rec0 = maze2d.run(cfg0, tmp_path / "qrl0.json", quiet=True)
     assert rec["status"] == "ok", rec.get("failure")
     trained = rec["metrics"]["multi_goal"]["normalized_d4rl"]
     untrained = rec0["metrics"]["multi_goal"]["normalized_d4rl"]
     se = rec["metrics"]["multi_goal"]["normalized_d4rl_se"] + rec0["metrics"]["multi_goal"]["normalized_d4rl_se"]
     assert trained > untrained + 2 * se, (trained, untrained, se)
-    evaluate = pytest.importorskip("bench.evaluate")
+    from bench.tasks.maze2d import evaluate
     rand = evaluate.evaluate(evaluate.random_policy(0), "umaze", "multi_goal", 100, seed=cfg["eval"]["seed"])
     assert trained > rand["normalized_d4rl"] + 2 * (rec["metrics"]["multi_goal"]["normalized_d4rl_se"]
                                                      + rand["normalized_d4rl_se"]), (trained, rand)

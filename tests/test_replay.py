@@ -5,7 +5,7 @@ import torch
 from scipy import stats
 from tensordict import TensorDict
 
-from bench.replay import GoalConditionedSampler
+from bench.tasks.maze2d.replay import GoalConditionedSampler
 
 
 def _indexed_data(lengths):

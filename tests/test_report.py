@@ -1,4 +1,4 @@
-"""bench.report: tidy CSV, the seed-layout Markdown table, aggregates, plots, header, problems, deviations."""
+"""bench.report.build: tidy CSV, the seed-layout Markdown table, aggregates, plots, header, problems, deviations."""
 from __future__ import annotations
 
 import argparse
@@ -14,7 +14,10 @@ import pandas as pd
 import pytest
 from rich.console import Console
 
-from bench import report, runner, stats
+from bench.report import build as report
+from bench.suites import runner
+from bench.report import stats
+from bench.suites import suite as suites
 from tests.test_runner import FAKE, SUITE, fake_job, fake_resolve, fake_score
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,15 +27,15 @@ DEVIATIONS = "- lambda lr 0.1 instead of 1e-2\n- 20k steps"
 def write_run(results: Path, algo: str, maze: str, seed: int, profile: str = "quick", marker: Path | None = None,
               deviations: str | None = None, protocols=None) -> dict:
     results.mkdir(parents=True, exist_ok=True)
-    suite = runner.load_suite(SUITE)
+    suite = suites.load_suite(SUITE)
     method = next(m for m in suite["methods"] if m["algo"] == algo)
-    protocols = protocols or runner.method_protocols(suite, method)
+    protocols = protocols or suites.method_protocols(suite, method)
     cfg = fake_resolve(algo, maze, profile, seed, [f"fake.marker_dir={marker or results}",
                                                    runner.protocols_override(protocols)])
     spec = runner.RunSpec(suite=SUITE, method=method["display"], algo=algo, maze=maze, profile=profile, seed=seed,
                           protocols=protocols, overrides=["train.steps=100"], cfg=cfg,
                           config_hash=runner.config_hash(cfg),
-                          record_path=str(runner.record_path(results, SUITE, algo, maze, profile, seed)),
+                          record_path=str(suites.record_path(results, SUITE, algo, maze, profile, seed)),
                           job=fake_job, runner_meta={"command": "python -m bench sweep --suite qrl_maze2d",
                                                      "deviations": deviations})
     runner.execute(spec)
@@ -56,10 +59,10 @@ def populated(tmp_path_factory):
     (results / "nan-crl-umaze-0").touch()
     write_run(results, "crl", "umaze", 0)       # failed: "loss_bc is nan"
     write_run(results, "gcbc", "umaze", 0, profile="smoke")
-    partial = runner.record_path(results, SUITE, "crl", "medium", "quick", 0)
+    partial = suites.record_path(results, SUITE, "crl", "medium", "quick", 0)
     partial.parent.mkdir(parents=True, exist_ok=True)
     partial.write_text('{"schema": 1, "status": "ok", "metr')
-    old = runner.record_path(results, SUITE, "crl", "large", "quick", 0)
+    old = suites.record_path(results, SUITE, "crl", "large", "quick", 0)
     old.parent.mkdir(parents=True, exist_ok=True)
     old.write_text(json.dumps({"schema": 0, "status": "ok", "algo": "crl", "maze": "large", "metrics": {
         "single_goal": {"normalized_d4rl": 999.0}}}))
@@ -105,7 +108,7 @@ def test_markdown_table_layout_values_and_seed_numbers(populated):
     md = out["markdown"].read_text()
     assert out["markdown"] == results / f"{SUITE}.md" and out["profile"] == "quick"
     rows = _table_rows(md.split("## Results")[1])
-    suite = runner.load_suite(SUITE)
+    suite = suites.load_suite(SUITE)
     assert list(rows) == [m["display"] for m in suite["methods"]]     # every method, in the suite's order
     cols = list(rows["QRL"])
     assert cols == ["Single-Goal umaze", "Single-Goal medium", "Single-Goal large", "Single-Goal **Average**",
@@ -148,7 +151,7 @@ def test_best_is_bold_and_follows_the_data(tmp_path):
     assert "(1 seed)" in rows["QRL"]["Single-Goal umaze"]                     # n = 1: no ± std
     assert "±" not in rows["QRL"]["Single-Goal umaze"].split(" · ")[0]
     write_run(results, "gcbc", "umaze", 1, marker=tmp_path)                    # nothing changes the order here
-    for p in (runner.record_path(results, SUITE, "gcbc", "umaze", "quick", s) for s in (0, 1)):
+    for p in (suites.record_path(results, SUITE, "gcbc", "umaze", "quick", s) for s in (0, 1)):
         rec = json.loads(p.read_text())
         rec["metrics"]["single_goal"]["normalized_d4rl"] = 500.0
         p.write_text(json.dumps(rec))
@@ -156,7 +159,7 @@ def test_best_is_bold_and_follows_the_data(tmp_path):
     assert rows["GCBC"]["Single-Goal umaze"].startswith("**500.00 ± 0.00** (2 seeds)")
     assert not rows["QRL"]["Single-Goal umaze"].startswith("**")
     # a tie for the best: both bold
-    p = runner.record_path(results, SUITE, "qrl", "umaze", "quick", 0)
+    p = suites.record_path(results, SUITE, "qrl", "umaze", "quick", 0)
     rec = json.loads(p.read_text())
     rec["metrics"]["single_goal"]["normalized_d4rl"] = 500.0
     p.write_text(json.dumps(rec))
@@ -165,7 +168,7 @@ def test_best_is_bold_and_follows_the_data(tmp_path):
 
 
 def test_seed_averages_reproduce_the_published_ones():
-    suite = runner.load_suite(SUITE)
+    suite = suites.load_suite(SUITE)
     seed = report.load_seed_table(suite)
     n = 0
     for setting, published in suite["seed_averages"].items():
@@ -244,9 +247,9 @@ def test_report_reads_only_records(populated):
     """Generating the report imports neither torch nor any algorithm module."""
     results, _ = populated
     code = ("import sys; sys.path.insert(0, %r)\n"
-            "from bench import report\n"
+            "from bench.report import build as report\n"
             "report.generate(%r, %r, reps=100)\n"
-            "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('algos.', 'bench.train', 'bench.datasets'))]\n"
+            "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('algos.', 'bench.experiments.maze2d', 'bench.tasks.maze2d.datasets'))]\n"
             "assert not bad, bad\n" % (str(REPO), SUITE, str(results)))
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
 

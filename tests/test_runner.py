@@ -1,7 +1,7 @@
-"""bench.runner / bench.executors: planning, resuming, failures, partial records, interrupts, executors.
+"""bench.suites.runner / bench.suites.executors: planning, resuming, failures, partial records, interrupts, executors.
 
 The mechanics run a small fake job (``fake_job`` below) that writes a realistic record per docs/interfaces.md, through
-the same ``bench.runner.execute`` wrapper and the real executors; ``test_real_*`` run the real ``bench.train.run``.
+the same ``bench.suites.runner.execute`` wrapper and the real executors; ``test_real_*`` run the real ``bench.experiments.maze2d.run``.
 """
 from __future__ import annotations
 
@@ -20,7 +20,10 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from bench import executors, runner
+from bench.suites import executors
+from bench.suites import runner
+from bench.suites import suite as suites
+from bench.experiments import maze2d
 
 SUITE = "qrl_maze2d"
 REPO = Path(__file__).resolve().parents[1]
@@ -28,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 # ------------------------------------------------------------------------------------------------- the fake job
 def fake_resolve(algo, maze, profile, seed, overrides):
-    """A stand-in for bench.config.resolve: a nested config, dotted overrides, unknown keys are errors."""
+    """A stand-in for bench.core.config.resolve: a nested config, dotted overrides, unknown keys are errors."""
     cfg = {"algo": algo, "maze": maze, "profile": profile, "seed": seed, "threads": 1,
            "train": {"steps": {"paper": 1000, "quick": 100, "smoke": 10}[profile], "batch_size": 8},
            "eval": {"protocols": ["single_goal", "multi_goal"], "episodes": 4},
@@ -82,7 +85,7 @@ def fake_job(cfg: dict, record_path: str) -> dict:
     rec = {"schema": 1, "status": status, "algo": cfg["algo"], "maze": cfg["maze"], "profile": cfg["profile"],
            "seed": cfg["seed"], "config": cfg, "metrics": metrics, "curve": curve, "failure": failure,
            "versions": {"torch": torch.__version__}, "device": "cpu", "threads": torch.get_num_threads(),
-           "config_hash": "bench.train's own", "cfg_threads": cfg["threads"],
+           "config_hash": "bench.experiments.maze2d's own", "cfg_threads": cfg["threads"],
            "wall_time_s": time.time() - t0 + 1.0}
     runner.write_atomic(record_path, rec)
     return rec
@@ -124,8 +127,8 @@ def records_on_disk(tmp_path: Path) -> dict[str, dict]:
 def test_suite_matches_the_seed_table():
     import pandas as pd
 
-    suite = runner.load_suite(SUITE)
-    seed = pd.read_csv(REPO / "bench" / "data" / "seed_qrl_maze2d.csv")
+    suite = suites.load_suite(SUITE)
+    seed = pd.read_csv(REPO / "bench" / "report" / "data" / "seed_qrl_maze2d.csv")
     displays = {m["display"]: m for m in suite["methods"]}
     assert set(seed["method"]) <= set(displays)
     assert set(seed["maze"]) == set(suite["mazes"]) == {"umaze", "medium", "large"}
@@ -138,23 +141,23 @@ def test_suite_matches_the_seed_table():
             assert set(m["settings"]) == set(seed[seed["method"] == name]["setting"]), name
     assert displays["MSG (#critic=64)"]["settings"] == ["single-goal"]
     assert {m["algo"] for m in suite["methods"]} == {"qrl", "crl", "msg", "msg_her", "gcbc", None}
-    assert runner.method_protocols(suite, displays["MSG (#critic=64)"]) == ["single_goal"]
-    assert runner.method_protocols(suite, displays["QRL"]) == ["single_goal", "multi_goal"]
+    assert suites.method_protocols(suite, displays["MSG (#critic=64)"]) == ["single_goal"]
+    assert suites.method_protocols(suite, displays["QRL"]) == ["single_goal", "multi_goal"]
     # data files are the project's own copies
     for name in ("seed_qrl_maze2d.csv", "seed_vip_offline_rl.csv", "seed_plan2vec_streetlearn.csv"):
-        assert (REPO / "bench" / "data" / name).is_file()
+        assert (REPO / "bench" / "report" / "data" / name).is_file()
 
 
 def test_parse_seeds():
-    assert runner.parse_seeds("3") == [0, 1, 2]
-    assert runner.parse_seeds(3) == [0, 1, 2]
-    assert runner.parse_seeds("0,1,2") == [0, 1, 2]
-    assert runner.parse_seeds("4,") == [4]
-    assert runner.parse_seeds("2-4") == [2, 3, 4]
-    assert runner.parse_seeds(None) == [0, 1, 2]
+    assert suites.parse_seeds("3") == [0, 1, 2]
+    assert suites.parse_seeds(3) == [0, 1, 2]
+    assert suites.parse_seeds("0,1,2") == [0, 1, 2]
+    assert suites.parse_seeds("4,") == [4]
+    assert suites.parse_seeds("2-4") == [2, 3, 4]
+    assert suites.parse_seeds(None) == [0, 1, 2]
     for bad in ("x", "1,1", "0"):
-        with pytest.raises(runner.UsageError):
-            runner.parse_seeds(bad)
+        with pytest.raises(suites.UsageError):
+            suites.parse_seeds(bad)
 
 
 @pytest.mark.parametrize("flag,value,needle", [
@@ -191,17 +194,17 @@ def test_not_implemented_methods_are_listed_not_run(tmp_path):
                        report=False)
     names = [n for n, _ in res.not_implemented]
     assert "QRL" in names and "Diffuser" in names and "GCBC" not in names
-    assert len(names) == len(runner.load_suite(SUITE)["methods"]) - 1
+    assert len(names) == len(suites.load_suite(SUITE)["methods"]) - 1
     assert calls(tmp_path) == ["gcbc/umaze/seed0"]
 
 
 def test_default_implemented_uses_the_algorithm_registry():
-    ok, reason = runner._default_implemented(None)
+    ok, reason = maze2d.implemented(None)
     assert not ok and "not implemented" in reason
     import algos
 
     for name in algos.ALGORITHMS:
-        ok, reason = runner._default_implemented(name)
+        ok, reason = maze2d.implemented(name)
         try:
             algos.get(name)
             assert ok
@@ -219,14 +222,14 @@ def test_sweep_writes_records_and_skips_finished_runs(tmp_path):
     assert len(recs) == 8 and sorted(calls(tmp_path)) == sorted(recs)
     for key, rec in recs.items():
         assert rec["status"] == "ok" and rec["schema"] == 1
-        assert rec["runner"]["config_hash"] == runner.config_hash(rec["config"]) == runner.record_hash(rec)
-        assert rec["config_hash"] == "bench.train's own"       # the job's own key is left alone
+        assert rec["runner"]["config_hash"] == runner.config_hash(rec["config"]) == suites.record_hash(rec)
+        assert rec["config_hash"] == "bench.experiments.maze2d's own"       # the job's own key is left alone
         assert rec["runner"]["suite"] == SUITE and rec["runner"]["overrides"] == [f"fake.marker_dir={tmp_path}"]
         assert rec["threads"] == 1  # 2 jobs x 1 thread on this machine, set inside the job
         expected = ["single_goal"] if rec["algo"] == "msg" else ["single_goal", "multi_goal"]
         assert rec["config"]["eval"]["protocols"] == expected and sorted(rec["metrics"]) == sorted(expected)
         assert "sweep --suite qrl_maze2d" in rec["runner"]["command"]
-    path = runner.record_path(tmp_path / "results", SUITE, "gcbc", "large", "smoke", 1)
+    path = suites.record_path(tmp_path / "results", SUITE, "gcbc", "large", "smoke", 1)
     assert path.is_file()
     # nothing left behind by the atomic writes
     assert not list((tmp_path / "results").rglob("*.tmp"))
@@ -275,12 +278,12 @@ def test_partial_and_foreign_records_are_rerun(tmp_path):
     args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "3", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
     root = tmp_path / "results"
-    p0 = runner.record_path(root, SUITE, "gcbc", "umaze", "smoke", 0)
-    p1 = runner.record_path(root, SUITE, "gcbc", "umaze", "smoke", 1)
+    p0 = suites.record_path(root, SUITE, "gcbc", "umaze", "smoke", 0)
+    p1 = suites.record_path(root, SUITE, "gcbc", "umaze", "smoke", 1)
     p0.write_text(p0.read_text()[: len(p0.read_text()) // 2])          # truncated mid-write
     p1.write_text(json.dumps({"hello": "world"}))                       # parsable, not a record
-    assert runner.classify_record(p0, None)[0] == "corrupt"
-    assert runner.classify_record(p1, None)[0] == "corrupt"
+    assert suites.classify_record(p0, None)[0] == "corrupt"
+    assert suites.classify_record(p1, None)[0] == "corrupt"
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
     assert sorted(calls(tmp_path)[3:]) == ["gcbc/umaze/seed0", "gcbc/umaze/seed1"]
     assert all(r["status"] == "ok" for r in records_on_disk(tmp_path).values())
@@ -289,11 +292,11 @@ def test_partial_and_foreign_records_are_rerun(tmp_path):
 def test_schema_mismatch_is_reported_and_not_mixed_in(tmp_path):
     args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
-    p = runner.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 1)
+    p = suites.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 1)
     old = json.loads(p.read_text())
     old["schema"] = 0
     p.write_text(json.dumps(old))
-    assert runner.classify_record(p, old["config_hash"])[0] == "schema"
+    assert suites.classify_record(p, old["config_hash"])[0] == "schema"
     c = quiet()
     res = runner.sweep(SUITE, "smoke", seeds="2", methods="gcbc", mazes="umaze",
                        overrides=[f"fake.marker_dir={tmp_path}"], results_dir=str(tmp_path / "results"),
@@ -314,7 +317,7 @@ def test_changed_config_supersedes_old_records(tmp_path):
     assert len(calls(tmp_path)) == 2
     rec = records_on_disk(tmp_path)["gcbc/umaze/seed0"]
     assert rec["metrics"]["single_goal"]["normalized_d4rl"] == fake_score("gcbc", "umaze", 0, "single_goal", 7)
-    p = runner.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 0)
+    p = suites.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 0)
     assert len(list(p.parent.glob(p.name + ".superseded-*"))) == 1
     assert runner.main(args2, backend=FAKE, console=quiet()) == 0 and len(calls(tmp_path)) == 2
 
@@ -349,7 +352,7 @@ def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
         # a terminal's Ctrl-C raises KeyboardInterrupt; under pytest-xdist the child inherits SIGINT ignored
         "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "import argparse\n"
-        "from bench import runner\n"
+        "from bench.suites import runner\n"
         "from tests.test_runner import FAKE\n"
         "p = runner.add_arguments(argparse.ArgumentParser())\n"
         "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
@@ -386,28 +389,28 @@ def test_execute_writes_a_failed_record_when_the_job_cannot_import(tmp_path):
     summary = runner.execute(spec)
     rec = json.loads((tmp_path / "r.json").read_text())
     assert summary["status"] == rec["status"] == "failed" and "ModuleNotFoundError" in rec["failure"]["reason"]
-    assert rec["runner"]["config_hash"] == "h" and rec["schema"] == runner.current_schema()
+    assert rec["runner"]["config_hash"] == "h" and rec["schema"] == suites.current_schema()
 
 
 def test_extract_deviations_section():
     rst = ("QRL.\n\nEquations here.\n\nDeviations\n----------\n- lambda lr 0.1 (paper 1e-2)\n- BC 0.5\n\n"
            "References\n----------\nWang et al.\n")
-    assert runner.extract_section(rst, "Deviations") == "Deviations\n\n- lambda lr 0.1 (paper 1e-2)\n- BC 0.5"
+    assert suites.extract_section(rst, "Deviations") == "Deviations\n\n- lambda lr 0.1 (paper 1e-2)\n- BC 0.5"
     md = "Title\n\n## Deviations from the paper\nfewer steps\n\n## Notes\nx"
-    assert runner.extract_section(md, "Deviations") == "Deviations from the paper\n\nfewer steps"
-    assert runner.extract_section("Deviations:\n  - widths 256\nOther:\n  y", "Deviations") == \
+    assert suites.extract_section(md, "Deviations") == "Deviations from the paper\n\nfewer steps"
+    assert suites.extract_section("Deviations:\n  - widths 256\nOther:\n  y", "Deviations") == \
         "Deviations:\n\n- widths 256"
     # a paragraph-opening colon heading with a Markdown table, to the end of the docstring
     table = "Text.\n\nDeviations (quick only; paper is exact):\n| a | b |\n|---|---|\n| 1 | 2 |"
-    assert runner.extract_section(table) == "Deviations (quick only; paper is exact):\n\n| a | b |\n|---|---|\n| 1 | 2 |"
+    assert suites.extract_section(table) == "Deviations (quick only; paper is exact):\n\n| a | b |\n|---|---|\n| 1 | 2 |"
     # a reST heading that says "deviation"; a reST table inside; a later "Deviations of x:" line mid-paragraph
     rst2 = ("Intro\n=====\nx\n\nProfiles and every deviation\n============================\nquick is small. "
             "Deviations of quick:\n\n====  ====\na     b\n====  ====\n1     2\n====  ====\n\nEnd note.")
-    got = runner.extract_section(rst2)
+    got = suites.extract_section(rst2)
     assert got.startswith("Profiles and every deviation\n\nquick is small.") and got.endswith("End note.")
-    assert runner.extract_section("no such section") is None
-    assert runner.extract_section("The deviations are none:\nmid-paragraph.") is not None  # opens the docstring
-    assert runner.extract_section("Intro text\nwith deviations noted:\nmore") is None   # mid-paragraph: no
+    assert suites.extract_section("no such section") is None
+    assert suites.extract_section("The deviations are none:\nmid-paragraph.") is not None  # opens the docstring
+    assert suites.extract_section("Intro text\nwith deviations noted:\nmore") is None   # mid-paragraph: no
 
 
 # ------------------------------------------------------------------------------------------------- executors
@@ -461,10 +464,10 @@ def test_ray_executor_runs_the_fake_job(tmp_path, local_ray):
 def _real_job_available() -> bool:
     import importlib.util
 
-    return all(importlib.util.find_spec(m) is not None for m in ("bench.train", "bench.config", "algos.gcbc"))
+    return all(importlib.util.find_spec(m) is not None for m in ("bench.experiments.maze2d", "bench.core.config", "algos.gcbc"))
 
 
-real = pytest.mark.skipif(not _real_job_available(), reason="bench.train / bench.config / algos.gcbc not there yet")
+real = pytest.mark.skipif(not _real_job_available(), reason="bench.experiments.maze2d / bench.core.config / algos.gcbc not there yet")
 
 
 def _real_args(tmp_path: Path, datasets_root: Path, *extra: str) -> argparse.Namespace:
@@ -476,7 +479,7 @@ def _real_args(tmp_path: Path, datasets_root: Path, *extra: str) -> argparse.Nam
 
 def _check_real_record(rec: dict, threads: int = 1) -> None:
     assert rec["status"] == "ok", rec.get("failure")
-    assert rec["schema"] == runner.current_schema() and rec["algo"] == "gcbc" and rec["profile"] == "smoke"
+    assert rec["schema"] == suites.current_schema() and rec["algo"] == "gcbc" and rec["profile"] == "smoke"
     assert sorted(rec["metrics"]) == ["multi_goal", "single_goal"]
     for proto in ("single_goal", "multi_goal"):
         m = rec["metrics"][proto]

@@ -1,4 +1,4 @@
-"""bench.stats: IQM and the stratified bootstrap, against known values, brute force and scipy."""
+"""bench.report.stats: IQM and the stratified bootstrap, against known values, brute force and scipy."""
 from __future__ import annotations
 
 import itertools
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats as sps
 
-from bench import stats
+from bench.report import stats
 
 
 def test_iqm_known_values():

@@ -4,11 +4,13 @@ import json
 import pytest
 
 import algos
-from bench import config, evaluate, train
+from bench.experiments import maze2d
+from bench.tasks.maze2d import evaluate
+from bench.experiments import maze2d as train
 
 
 def _cfg(overrides=(), seed=0):
-    return config.resolve("gcbc", "umaze", "smoke", seed=seed, overrides=list(overrides))
+    return maze2d.resolve("gcbc", "umaze", "smoke", seed=seed, overrides=list(overrides))
 
 
 def test_gcbc_beats_random(umaze_name, tmp_path):
@@ -100,25 +102,25 @@ def test_nan_loss_marks_the_run_failed_and_keeps_existing_records(umaze_name, tm
 
 def test_config_errors_name_the_valid_choices():
     with pytest.raises(ValueError, match="valid: .*gcbc"):
-        config.resolve("gcbcc", "umaze", "smoke")
+        maze2d.resolve("gcbcc", "umaze", "smoke")
     with pytest.raises(ValueError, match="valid: umaze, medium, large"):
-        config.resolve("gcbc", "maze2d", "smoke")
+        maze2d.resolve("gcbc", "maze2d", "smoke")
     with pytest.raises(ValueError, match="valid: paper, quick, smoke"):
-        config.resolve("gcbc", "umaze", "fast")
+        maze2d.resolve("gcbc", "umaze", "fast")
     with pytest.raises(KeyError, match="valid: .*batch_size.*steps"):
-        config.resolve("gcbc", "umaze", "smoke", overrides=["train.stepz=3"])
+        maze2d.resolve("gcbc", "umaze", "smoke", overrides=["train.stepz=3"])
     with pytest.raises(KeyError, match="valid: "):
-        config.resolve("gcbc", "umaze", "smoke", overrides=["nosuch.key=3"])
+        maze2d.resolve("gcbc", "umaze", "smoke", overrides=["nosuch.key=3"])
 
 
 def test_overrides_parse_values():
-    cfg = config.resolve("gcbc", "umaze", "smoke", overrides=["train.steps=7", "model.hidden=[8, 8]",
+    cfg = maze2d.resolve("gcbc", "umaze", "smoke", overrides=["train.steps=7", "model.hidden=[8, 8]",
                                                               "device=cpu", "eval.protocols=[\"single_goal\"]"])
     assert cfg["train"]["steps"] == 7 and cfg["model"]["hidden"] == [8, 8] and cfg["device"] == "cpu"
     assert cfg["dataset"]["size"] == 30_000
-    assert config.resolve("gcbc", "umaze", "smoke")["eval"]["protocols"] == ["single_goal", "multi_goal"]
-    assert config.resolve("gcbc", "large", "smoke")["eval"]["protocols"][-1] == "ogbench_tasks"
-    assert config.config_hash(cfg) != config.config_hash(config.resolve("gcbc", "umaze", "smoke"))
+    assert maze2d.resolve("gcbc", "umaze", "smoke")["eval"]["protocols"] == ["single_goal", "multi_goal"]
+    assert maze2d.resolve("gcbc", "large", "smoke")["eval"]["protocols"][-1] == "ogbench_tasks"
+    assert maze2d.config_hash(cfg) != maze2d.config_hash(maze2d.resolve("gcbc", "umaze", "smoke"))
 
 
 def test_unknown_protocol_in_config_fails_before_training(umaze_name, tmp_path):

@@ -316,7 +316,7 @@ def test_vip_reward_transform_gives_d_o_minus_d_next():
 
 
 # ------------------------------------------------------------------------------------------------- Fetch
-fetch = pytest.importorskip("bench.fetch")
+from bench.tasks.fetch import envs as fetch
 
 
 @functools.lru_cache(maxsize=1)

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from bench import vip_data, vip_train
-from bench.records import read_record
+from bench.tasks.fetch import data as vip_data
+from bench.experiments import vip as vip_train
+from bench.core.records import read_record
 
 torch.set_num_threads(1)
 
@@ -53,10 +54,10 @@ def test_tampered_or_missing_data_is_refused(smoke_root, tmp_path):
     raw = bytearray(frames_file.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     frames_file.write_bytes(bytes(raw))
-    with pytest.raises(vip_data.VIPDataError, match=r"frames.*sha256.*python -m bench.vip_data build --what demos "
+    with pytest.raises(vip_data.VIPDataError, match=r"frames.*sha256.*python -m bench.tasks.fetch.data build --what demos "
                                                     r"--tasks reach --profile smoke --seed 0"):
         vip_data.load_demos("reach", "smoke", root=tmp_path)
-    with pytest.raises(vip_data.VIPDataError, match="not built.*python -m bench.vip_data build --what corpus"):
+    with pytest.raises(vip_data.VIPDataError, match="not built.*python -m bench.tasks.fetch.data build --what corpus"):
         vip_data.load_corpus("smoke", seed=3, root=tmp_path)
 
 
@@ -179,10 +180,12 @@ def test_smoke_end_to_end_run_writes_a_valid_record(smoke_root, tmp_path):
 
 def test_run_without_data_writes_a_failed_record(tmp_path):
     cfg = vip_train.resolve("vip_rwr", "push", "smoke", 0, [f"data.root={tmp_path / 'none'}"])
-    with pytest.raises(vip_data.VIPDataError, match="python -m bench.vip_data build"):
-        vip_train.run(cfg, tmp_path / "r.json")
+    returned = vip_train.run(cfg, tmp_path / "r.json")
     record = read_record(tmp_path / "r.json")
+    assert record == json.loads(json.dumps(returned, default=str))  # the job returns what it wrote (the runner stamps it)
     assert record["status"] == "failed" and record["failure"]["phase"] == "data"
+    assert "VIPDataError" in record["failure"]["reason"]
+    assert "python -m bench.tasks.fetch.data build" in record["failure"]["reason"]
 
 
 @pytest.mark.slow

@@ -1,6 +1,6 @@
-"""The VIP table as a runner suite: bench/suites/vip_offline_rl.json, bench.vip_train.BACKEND, its report.
+"""The VIP table as a runner suite: bench/suites/vip_offline_rl.json, bench.experiments.vip.BACKEND, its report.
 
-The sweeps run the real ``bench.vip_train.run`` in-process (``serial`` executor) with its expensive pieces (data
+The sweeps run the real ``bench.experiments.vip.run`` in-process (``serial`` executor) with its expensive pieces (data
 loading, pre-training, policy fit, Fetch rollouts) replaced by fakes, so the records are the real record format.
 """
 from __future__ import annotations
@@ -17,8 +17,12 @@ import pytest
 import torch
 from rich.console import Console
 
-from bench import report, runner, vip_data, vip_train
-from bench.records import config_hash
+from bench.report import build as report
+from bench.suites import runner
+from bench.tasks.fetch import data as vip_data
+from bench.experiments import vip as vip_train
+from bench.core.records import config_hash
+from bench.suites import suite as suites
 
 SUITE = "vip_offline_rl"
 REPO = Path(__file__).resolve().parents[1]
@@ -41,7 +45,7 @@ def fake_pieces(monkeypatch):
         None, {"name": vip_data.demo_name(task, profile, seed), "sha256": {"frames": "d" * 64}}))
     monkeypatch.setattr(vip_train, "pretrain", lambda cfg, quiet=True: (
         None, {"cached": False, "path": "enc.pt", "train_s": 0.0, "sources": {"corpus": "c" * 64}}, []))
-    monkeypatch.setattr(vip_train, "train_policy", lambda cfg, demos, encoder, generator: (cfg, [], {}))
+    monkeypatch.setattr(vip_train, "train_policy", lambda cfg, demos, encoder, generator, quiet=True: (cfg, [], {}))
 
     def evaluate(net, task, rollouts, n_envs=10):  # ``net`` is the fake policy: the run's config
         runs.append(f"{net['method']}/{task}/seed{net['seed']}")
@@ -66,8 +70,8 @@ def sweep(tmp_path, **kw):
 
 # ------------------------------------------------------------------------------------------------- suite + plan
 def test_suite_loads_and_matches_the_seed_table():
-    suite = runner.load_suite(SUITE)
-    assert runner.suite_backend(suite) is vip_train.BACKEND
+    suite = suites.load_suite(SUITE)
+    assert runner.suite_backend(suite) == runner.Backend.of_module("bench.experiments.vip")
     assert suite["mazes"] == suite["tasks"] and set(suite["tasks"]) == set(vip_data.TASK_NAMES)
     assert suite["column_noun"] == "task" and suite["metric"] == "success"
     assert [m["algo"] for m in suite["methods"]] == list(vip_train.METHODS)
@@ -83,21 +87,21 @@ def test_suite_loads_and_matches_the_seed_table():
     assert report.seed_value(seed, "fixed-goal", "push", "In-Domain VIP-RWR") == (0.0, 0.0)
     assert report.seed_average(seed, "fixed-goal", suite["tasks"], "VIP-RWR") == pytest.approx(85.0)
     # the maze suite keeps its own shape
-    maze = runner.load_suite("qrl_maze2d")
-    assert maze["column_noun"] == "maze" and runner.suite_backend(maze) == runner.Backend()
+    maze = suites.load_suite("qrl_maze2d")
+    assert maze["column_noun"] == "maze" and runner.suite_backend(maze) == runner.Backend.of_module("bench.experiments.maze2d")
 
 
 def test_plan_is_methods_x_tasks_x_seeds_with_the_record_layout(tmp_path):
-    suite = runner.load_suite(SUITE)
+    suite = suites.load_suite(SUITE)
     plan = runner.build_plan(suite, "quick", [0, 1, 2], suite["methods"], suite["mazes"], [], str(tmp_path),
-                             vip_train.BACKEND)
+                             runner.Backend.of_module("bench.experiments.vip"))
     assert not plan.not_implemented and len(plan.specs) == 7 * 4 * 3
     assert len({s.record_path for s in plan.specs}) == 84
     for s in plan.specs:
         assert s.record_path == str(tmp_path / "runs" / SUITE / s.algo / s.maze / f"quick-seed{s.seed}.json")
         assert s.cfg["method"] == s.algo and s.cfg["task"] == s.maze and s.cfg["seed"] == s.seed
         assert s.config_hash == config_hash(s.cfg) and s.cfg["eval"]["protocols"] == ["fixed_goal"]
-        assert s.job == "bench.vip_train:run"
+        assert s.job == "bench.experiments.vip:run"
         module = "R3M without language" if s.algo.startswith("r3m") else "repr.indomain_steps"
         assert module in s.runner_meta["deviations"]  # each method's module docstring, recorded with the run
     steps = {s.algo: s.cfg["repr"]["steps"] for s in plan.specs}
@@ -124,7 +128,7 @@ def test_sweep_writes_records_and_a_rerun_skips_them(tmp_path, fake_pieces):
         100 * np.sqrt(k / 10 * (1 - k / 10) / 10)), "episodes": 10}
     assert rec["metrics"]["success"] == 10.0 * k  # the flat keys stay
     assert rec["runner"]["config_hash"] == rec["config_hash"] == config_hash(rec["config"])
-    assert runner.classify_record(path, rec["runner"]["config_hash"])[0] == "ok"
+    assert suites.classify_record(path, rec["runner"]["config_hash"])[0] == "ok"
     # the same sweep again: everything is done
     res = sweep(tmp_path, methods="vip_rwr,In-Domain VIP-BC", mazes="slide,reach")
     assert (res.ran, res.skipped) == (0, 8) and len(runs) == 8 and len(ensured) == 1
@@ -170,7 +174,7 @@ def test_report_has_the_seed_layout_seed_values_and_bold_best(tmp_path, fake_pie
     assert header == ["Method", "Pre-training", "Success % Slide (seed: CloseDrawer)", "Success % Push (seed: "
                       "PushBottle)", "Success % PickAndPlace (seed: PlaceMelon)", "Success % Reach (seed: FoldTowel)",
                       "Success % **Average**"]
-    assert list(rows) == [m["display"] for m in runner.load_suite(SUITE)["methods"]]
+    assert list(rows) == [m["display"] for m in suites.load_suite(SUITE)["methods"]]
     assert rows["In-Domain VIP-RWR"]["Pre-training"] == "in-domain" and rows["Scratch-BC"]["Pre-training"] == "none"
     slide = [10.0 * fake_successes("vip_rwr", "slide", k) for k in (0, 1)]
     assert rows["VIP-RWR"]["Success % Slide (seed: CloseDrawer)"] == (

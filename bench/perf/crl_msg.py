@@ -27,7 +27,7 @@ from torch.utils.flop_counter import flop_registry
 
 from algos import crl, msg
 from bench.perf.common import gemm_peak_gflops
-from bench.train import update
+from bench.core.loop import update
 
 
 class MatmulFlops(TorchDispatchMode):

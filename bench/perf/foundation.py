@@ -21,7 +21,7 @@ def _synthetic_transitions(n: int, episode_length: int = 900) -> TensorDict:
 
 
 def generation(quick: bool) -> list[dict]:
-    from bench.datasets import generate_stream
+    from bench.tasks.maze2d.datasets import generate_stream
 
     steps = 10_000 if quick else 50_000
     rows = []
@@ -29,7 +29,7 @@ def generation(quick: bool) -> list[dict]:
         ms = median_ms(lambda: generate_stream(maze, steps, seed=0), reps=3, warmup=0)
         rows.append({"group": "generation", "name": f"D4RL recipe stream, {maze}", "config": f"{steps} steps",
                      "median_ms": ms, "rate": f"{steps / ms * 1e3:,.0f} steps/s", "target": "≥ 15,000 steps/s"})
-    from bench.datasets import make_env
+    from bench.tasks.maze2d.envs import make_env
 
     env = make_env("umaze", continuing_task=True, reset_target=True).unwrapped
     env.reset(seed=0)
@@ -43,7 +43,7 @@ def generation(quick: bool) -> list[dict]:
 def sampling(quick: bool) -> list[dict]:
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    from bench.replay import GoalConditionedSampler
+    from bench.tasks.maze2d.replay import GoalConditionedSampler
 
     n = 1_000_000 if quick else 4_000_000
     data = _synthetic_transitions(n)
@@ -68,7 +68,7 @@ def sampling(quick: bool) -> list[dict]:
 
 
 def evaluation(quick: bool) -> list[dict]:
-    from bench import evaluate
+    from bench.tasks.maze2d import evaluate
 
     episodes = 100 if quick else 500
     rows = []
@@ -85,15 +85,15 @@ def evaluation(quick: bool) -> list[dict]:
 
 def gcbc_updates(quick: bool) -> list[dict]:
     import algos
-    from bench import config
-    from bench.replay import GoalConditionedSampler
-    from bench.train import update
+    from bench.experiments import maze2d
+    from bench.tasks.maze2d.replay import GoalConditionedSampler
+    from bench.core.loop import update
 
     rows = []
     module, _ = algos.get("gcbc")
     data = _synthetic_transitions(200_000)
     for profile in ("quick", "paper"):
-        cfg = config.resolve("gcbc", "umaze", profile)
+        cfg = maze2d.resolve("gcbc", "umaze", profile)
         agent = module.make_agent(cfg, 4, 4, 2, "cpu")
         sampler = GoalConditionedSampler(data, cfg["sampler"]["goals"], cfg["train"]["batch_size"], seed=0)
         batch = sampler.sample()

@@ -20,7 +20,7 @@ from tensordict import TensorDict
 
 from algos import qrl
 from bench.perf.common import gemm_peak_gflops, median_ms
-from bench.train import update
+from bench.core.loop import update
 
 # anchors: the official quasimetric-rl code @ 0a611a4 (torchqmet IQE), one full training step timed on this machine
 # (2 threads, quiet machine); paper_b4096 was estimated, not timed directly; none was taken at the quick profile's size

@@ -56,7 +56,7 @@ def _encoder_update(kind: str, profile: str):
 
 
 def _render_fps(task: str, size: int, frames: int = 60) -> float:
-    from bench import fetch
+    from bench.tasks.fetch import envs as fetch
 
     env = fetch.make_env(task, render=True, size=size)
     env.reset(seed=0)

@@ -2,7 +2,7 @@
 
 Recipe (D4RL ``generate_maze2d_datasets.py``, Minari's pointmaze regeneration): one continuous stream in a
 gymnasium-robotics PointMaze with ``continuing_task=True, reset_target=True``; the D4RL Q-iteration planner + PD
-waypoint controller (`bench.mazes.WaypointController`) steers to the current goal, each action gets N(0, 0.5) noise
+waypoint controller (`bench.tasks.maze2d.mazes.WaypointController`) steers to the current goal, each action gets N(0, 0.5) noise
 and is clipped to [−1, 1]; a new random goal is drawn when the goal is reached (the env does this) or after the
 maze's horizon without reaching it; episodes are split at every goal change.
 
@@ -24,7 +24,9 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from bench.mazes import SUCCESS_RADIUS, WaypointController, get_maze
+from bench.tasks.maze2d import evaluate
+from bench.tasks.maze2d.envs import make_env
+from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, WaypointController, get_maze
 
 NAMESPACE = "gcrl"
 RECIPE = "d4rl-maze2d-noisy"
@@ -87,15 +89,6 @@ def _minari_path(root):
             os.environ.pop("MINARI_DATASETS_PATH", None)
         else:
             os.environ["MINARI_DATASETS_PATH"] = previous
-
-
-def make_env(maze: str, **kwargs):
-    """A gymnasium-robotics PointMaze env (the unwrapped MuJoCo env; time limits are the caller's)."""
-    import gymnasium as gym
-    import gymnasium_robotics
-
-    gym.register_envs(gymnasium_robotics)
-    return gym.make(get_maze(maze).gym_id, **kwargs)
 
 
 def generate_stream(maze: str, size: int, seed: int, progress=None) -> dict[str, np.ndarray]:
@@ -207,8 +200,6 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
     import minari
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from bench import evaluate
-
     spec = get_maze(maze)
     name = dataset_name(maze, size, seed)
     root = dataset_root(root)
@@ -240,7 +231,7 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
             eval_env=eval_env,
             algorithm_name=f"{RECIPE} (Q-iteration planner + PD waypoint controller, N(0, {ACTION_NOISE_STD}) noise)",
             author="gcrl-bench",
-            code_permalink="bench/datasets.py",
+            code_permalink="bench/tasks/maze2d/datasets.py",
             ref_min_score=refs["random"],
             ref_max_score=refs["expert"],
             description=f"PointMaze {maze}: {size} transitions of the D4RL maze2d noisy recipe, seed {seed}.",

@@ -7,30 +7,19 @@ record out, written atomically to ``<results>/runs/<suite>/<algo>/<maze>/<profil
 resolved config it passed to the job) and ``runner`` (suite, method, protocols, overrides, the sweep command and the
 method's "Deviations" docstring section, so the report needs nothing but records).
 
-Resuming: before submitting, every planned run's record is classified (``classify_record``):
-
-============  ==========================================================  ===================================
-state         meaning                                                     the sweep
-============  ==========================================================  ===================================
-``ok``        status ok, config hash matches                              skips it
-``failed``    status failed, config hash matches                          skips it; reruns with --retry-failed
-``stale``     a finished record of a *different* resolved config          moves it aside (``*.superseded-<h>``), reruns
-``schema``    a record of another schema version                          reports it, moves it aside, reruns
-``corrupt``   unparsable / partial / not a record                         reruns (overwrites it)
-``missing``   no record                                                   runs it
-============  ==========================================================  ===================================
+Resuming: before submitting, every planned run's record is classified (``bench.suites.suite.classify_record``:
+ok and failed are kept, stale / schema / corrupt records are moved aside and rerun, missing ones run).
 
 Interrupting (Ctrl-C) or a crash of the runner loses only runs in flight: every finished run's record is on disk.
 The job function and the config resolver are injectable (``Backend``), which is how tests drive the mechanics with a
-fake job. A suite may name its own backend (``"backend": "module:ATTRIBUTE"``, e.g. the VIP table's
-``bench.vip_train:BACKEND``); without one it runs ``bench.train`` on the maze datasets. A suite's columns are its
+fake job. A suite names its experiment module as its backend (``"backend": "bench.experiments.vip"`` for the
+VIP table); without one it runs ``bench.experiments.maze2d`` on the maze datasets. A suite's columns are its
 ``"mazes"``, or its ``"tasks"`` (``column_noun`` "task"): either way they become ``RunSpec.maze`` and the ``<maze>``
 folder of the record path, so the runner and the report treat both alike.
 """
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import importlib
 import importlib.util
@@ -38,233 +27,20 @@ import json
 import os
 import shlex
 import sys
-import textwrap
 import time
 import traceback
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
-from bench import executors as ex
-from bench.records import SCHEMA_VERSION, canonical, config_hash, package_versions, read_record
-from bench.records import write_json_atomic as write_atomic
+from bench.core.records import canonical, config_hash, package_versions, read_record
+from bench.core.records import write_json_atomic as write_atomic
+from bench.suites import executors as ex
+from bench.suites.suite import (CLI, UsageError, available_suites, check_profile, classify_record, current_schema,
+                                deviations_section, load_suite, method_protocols, parse_seeds, record_hash, record_path, select_mazes,
+                                select_methods, supersede)
+from bench.suites.ui import SweepUI
 
-PROFILES = ("paper", "quick", "smoke")
-SUITES_DIR = Path(__file__).resolve().parent / "suites"
-CLI = "python -m bench"  # bench/__main__.py -> bench.cli.main
-DEFAULT_JOB = "bench.train:run"
-
-
-def current_schema() -> int:
-    return SCHEMA_VERSION
-
-
-# ------------------------------------------------------------------------------------------------------ suites
-class UsageError(ValueError):
-    """A bad command-line choice; the message names the valid ones."""
-
-
-def available_suites() -> list[str]:
-    return sorted(p.stem for p in SUITES_DIR.glob("*.json"))
-
-
-def load_suite(name: str) -> dict:
-    path = SUITES_DIR / f"{name}.json"
-    if not path.is_file():
-        raise UsageError(f"unknown suite {name!r}; valid: {', '.join(available_suites())}")
-    suite = json.loads(path.read_text())
-    suite.setdefault("name", name)
-    suite.setdefault("profiles", list(PROFILES))
-    if "tasks" in suite:  # the columns of a task suite play the role of the mazes (RunSpec.maze, record folders)
-        suite.setdefault("mazes", list(suite["tasks"]))
-        suite.setdefault("column_noun", "task")
-    suite.setdefault("column_noun", "maze")
-    for m in suite["methods"]:
-        m.setdefault("settings", [s["name"] for s in suite["settings"]])
-    return suite
-
-
-def method_protocols(suite: dict, method: dict) -> list[str]:
-    by_name = {s["name"]: s["protocol"] for s in suite["settings"]}
-    protocols = [by_name[s] for s in method["settings"]]
-    for p in suite.get("extra_protocols", []):
-        if p not in protocols:
-            protocols.append(p)
-    return protocols
-
-
-def select_methods(suite: dict, spec: str | None) -> list[dict]:
-    methods = suite["methods"]
-    if not spec:
-        return list(methods)
-    chosen = []
-    for token in [t.strip() for t in spec.split(",") if t.strip()]:
-        match = [m for m in methods if token == m.get("algo") or token.lower() == m["display"].lower()]
-        if not match:
-            valid = [m["algo"] for m in methods if m.get("algo")] + [f'"{m["display"]}"' for m in methods]
-            raise UsageError(f"unknown method {token!r} in suite {suite['name']}; valid: {', '.join(valid)}")
-        chosen.extend(m for m in match if m not in chosen)
-    return chosen
-
-
-def select_mazes(suite: dict, spec: str | None) -> list[str]:
-    if not spec:
-        return list(suite["mazes"])
-    mazes = [t.strip() for t in spec.split(",") if t.strip()]
-    for m in mazes:
-        if m not in suite["mazes"]:
-            raise UsageError(f"unknown {suite.get('column_noun', 'maze')} {m!r} in suite {suite['name']}; "
-                             f"valid: {', '.join(suite['mazes'])}")
-    return mazes
-
-
-def parse_seeds(spec: str | int | None, default: Iterable[int] = (0, 1, 2)) -> list[int]:
-    """``"0,1,2"`` (a list), ``"3"`` (three seeds: 0, 1, 2), ``"5-9"`` (a range), ``"7,"`` (the single seed 7)."""
-    if spec is None or spec == "":
-        return list(default)
-    if isinstance(spec, int):
-        return list(range(spec))
-    s = str(spec).strip()
-    try:
-        if "," in s:
-            out: list[int] = []
-            for part in (p.strip() for p in s.split(",")):
-                if not part:
-                    continue
-                if "-" in part:
-                    lo, hi = part.split("-")
-                    out.extend(range(int(lo), int(hi) + 1))
-                else:
-                    out.append(int(part))
-            seeds = out
-        elif "-" in s:
-            lo, hi = s.split("-")
-            seeds = list(range(int(lo), int(hi) + 1))
-        else:
-            seeds = list(range(int(s)))
-    except ValueError:
-        raise UsageError(f"bad --seeds {spec!r}: use a count (3), a list (0,1,2), a range (0-4) or one seed (7,)")
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise UsageError(f"bad --seeds {spec!r}: need distinct non-negative seeds")
-    return seeds
-
-
-def check_profile(suite: dict, profile: str) -> None:
-    if profile not in suite["profiles"]:
-        raise UsageError(f"unknown profile {profile!r}; valid: {', '.join(suite['profiles'])}")
-
-
-# ------------------------------------------------------------------------------------------------------ records
-def record_path(results_dir: str | os.PathLike, suite: str, algo: str, maze: str, profile: str, seed: int) -> Path:
-    return Path(results_dir) / "runs" / suite / algo / maze / f"{profile}-seed{seed}.json"
-
-
-def record_hash(rec: dict) -> str | None:
-    """The runner's hash of a record's config: stamped in ``record["runner"]["config_hash"]``, else recomputed
-    from ``record["config"]`` (a record written by ``bench train`` directly); both use bench.records.config_hash."""
-    stamped = (rec.get("runner") or {}).get("config_hash") if isinstance(rec.get("runner"), dict) else None
-    if stamped:
-        return stamped
-    if isinstance(rec.get("config"), dict):
-        return config_hash(rec["config"])
-    return None
-
-
-def classify_record(path: str | os.PathLike, cfg_hash: str | None, schema: int | None = None) -> tuple[str, dict | None]:
-    """``(state, record)`` with state one of ok, failed, stale, schema, corrupt, missing (module docstring)."""
-    schema = current_schema() if schema is None else schema
-    path = Path(path)
-    if not path.exists():
-        return "missing", None
-    rec = read_record(path)
-    if rec is None:
-        return "corrupt", None
-    if rec.get("schema") != schema:
-        return "schema", rec
-    if rec.get("status") not in ("ok", "failed"):
-        return "corrupt", rec
-    if rec["status"] == "ok" and not isinstance(rec.get("metrics"), dict):
-        return "corrupt", rec
-    if cfg_hash is not None and record_hash(rec) != cfg_hash:
-        return "stale", rec
-    return rec["status"], rec
-
-
-def supersede(path: Path, rec: dict | None) -> Path:
-    """Move a record that is about to be replaced aside (kept, but no longer a ``*.json`` the report reads)."""
-    tag = (record_hash(rec) or "nohash")[:10] if rec else "unknown"
-    target = path.with_name(f"{path.name}.superseded-{tag}")
-    k = 1
-    while target.exists():
-        target = path.with_name(f"{path.name}.superseded-{tag}.{k}")
-        k += 1
-    os.replace(path, target)
-    return target
-
-
-def method_module(algo: str | None, module: str | None = None) -> str | None:
-    """The module of a suite method: its ``"module"`` key when the suite gives one, else the algorithm registry's."""
-    if module or not algo:
-        return module
-    try:
-        return importlib.import_module("algos").ALGORITHMS[algo].split(":")[0]
-    except (ImportError, KeyError, AttributeError, ValueError):
-        return None
-
-
-def module_section(module_name: str | None, title: str) -> str | None:
-    """The section ``title`` of a module's docstring, read from its source (the module is not run)."""
-    try:
-        spec = importlib.util.find_spec(module_name) if module_name else None
-    except (ImportError, ValueError):
-        return None
-    if spec is None or not spec.origin or not os.path.exists(spec.origin):
-        return None
-    try:
-        doc = ast.get_docstring(ast.parse(Path(spec.origin).read_text()))
-    except (OSError, SyntaxError):
-        return None
-    return extract_section(doc or "", title)
-
-
-def deviations_section(algo: str | None, module: str | None = None) -> str | None:
-    """The "Deviations" section of the method module's docstring (``module``, else the registry's for ``algo``)."""
-    return module_section(method_module(algo, module), "Deviations")
-
-
-def extract_section(doc: str, title: str = "Deviations") -> str | None:
-    """The section of a docstring whose heading mentions ``title`` (case-insensitive), heading line included.
-
-    Headings recognised (at column 0): reST (a line underlined with ``=-~^``), Markdown (``# ...``), and a
-    paragraph-opening line ending in ``:`` (e.g. ``Deviations from the paper, each a config value:``). The section
-    ends at the next reST / Markdown heading or short ``Word:`` paragraph heading, or at the end of the docstring.
-    """
-    lines = doc.splitlines()
-    rules = set("=-~^")
-
-    def underlined(i: int) -> bool:
-        nxt = lines[i + 1].strip() if i + 1 < len(lines) else ""
-        return len(nxt) >= 3 and set(nxt) <= rules and not set(lines[i].strip()) <= rules
-
-    def heading(i: int, start: bool) -> bool:
-        line = lines[i]
-        text = line.strip()
-        if not text or line[0].isspace():
-            return False
-        if underlined(i) or text.startswith("#"):
-            return True
-        opens_paragraph = i == 0 or not lines[i - 1].strip()
-        after_indented = i > 0 and lines[i - 1][:1].isspace()
-        return text.endswith(":") and ((start and opens_paragraph) or
-                                       (not start and len(text) < 40 and (opens_paragraph or after_indented)))
-
-    start = next((i for i in range(len(lines)) if heading(i, True) and title.lower().rstrip("s") in lines[i].lower()), None)
-    if start is None:
-        return None
-    head = lines[start].strip().lstrip("#").strip()
-    body_start = start + (2 if underlined(start) else 1)
-    end = next((j for j in range(body_start, len(lines)) if heading(j, False)), len(lines))
-    body = textwrap.dedent("\n".join(lines[body_start:end])).strip("\n")
-    return (head + "\n\n" + body).strip() if body.strip() else head
+DEFAULT_JOB = "bench.experiments.maze2d:run"
 
 
 # ------------------------------------------------------------------------------------------------------- jobs
@@ -374,53 +150,29 @@ def _accepts(fn: Callable, name: str) -> bool:
 
 
 # ----------------------------------------------------------------------------------------------------- backend
-def _default_resolve(algo, maze, profile, seed, overrides):
-    from bench import config
-
-    return config.resolve(algo, maze, profile, seed, overrides)
-
-
-def _default_implemented(algo: str | None) -> tuple[bool, str]:
-    if not algo:
-        return False, "not implemented (no algorithm in the suite: algo is null)"
-    try:
-        import algos
-
-        algos.get(algo)
-    except (ImportError, ModuleNotFoundError) as e:
-        return False, f"not implemented ({type(e).__name__}: {e})"
-    return True, ""
-
-
-def _default_prepare(specs: list["RunSpec"], console) -> None:
-    """Build every dataset the runs need, once, here in the parent (jobs running side by side must not race to
-    build the same dataset)."""
-    from bench import datasets
-
-    needed = {}
-    for spec in specs:
-        d = spec.cfg.get("dataset") or {}
-        key = (spec.maze, int(d.get("size")), int(d.get("seed", 0)), d.get("root"))
-        needed[key] = None
-    for maze, size, seed, root in needed:
-        name = datasets.dataset_name(maze, size, seed)
-        console.print(f"dataset {name}: checking / building")
-        datasets.ensure(maze, size, seed, root=root, quiet=True)
+DEFAULT_BACKEND = "bench.experiments.maze2d"
 
 
 @dataclasses.dataclass
 class Backend:
-    """The pieces the runner calls; tests swap in fakes."""
+    """The pieces the runner calls (tests swap in fakes). An experiment module is a backend: it defines
+    ``resolve(method, column, profile, seed, overrides) -> cfg``, ``run(cfg, record_path, quiet) -> record``,
+    ``implemented(method) -> (ok, reason)`` and ``prepare(specs, console)`` (build the data the runs need)."""
 
-    resolve: Callable[..., dict] = _default_resolve
-    job: str | Callable = DEFAULT_JOB
-    implemented: Callable[[str | None], tuple[bool, str]] = _default_implemented
-    prepare: Callable[[list, Any], None] = _default_prepare
+    resolve: Callable[..., dict]
+    job: str | Callable
+    implemented: Callable[[str | None], tuple[bool, str]]
+    prepare: Callable[[list, Any], None]
+
+    @classmethod
+    def of_module(cls, name: str) -> "Backend":
+        module = importlib.import_module(name)
+        return cls(resolve=module.resolve, job=f"{name}:run", implemented=module.implemented, prepare=module.prepare)
 
 
 def suite_backend(suite: dict) -> Backend:
-    """The suite's own backend (``"backend": "module:ATTRIBUTE"``), else the maze backend (bench.train)."""
-    return _import_callable(suite["backend"]) if suite.get("backend") else Backend()
+    """The experiment module the suite names (``"backend"``), else the Maze2D experiment."""
+    return Backend.of_module(suite.get("backend") or DEFAULT_BACKEND)
 
 
 def protocols_override(protocols: list[str]) -> str:
@@ -463,90 +215,6 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
                     threads=threads, job=backend.job,
                     runner_meta={"command": command, "deviations": deviations}))
     return Plan(specs, missing)
-
-
-# ---------------------------------------------------------------------------------------------------------- UI
-class SweepUI:
-    """rich: an overall bar with ETA, a live table of finished runs and the runs in flight (elapsed time each)."""
-
-    def __init__(self, total: int, console=None, enabled: bool = True, max_rows: int = 20):
-        from rich.console import Console
-
-        self.console = console or Console(stderr=True)
-        self.enabled = enabled
-        self.total = total
-        self.max_rows = max_rows
-        self.finished: list[tuple[RunSpec, dict]] = []
-        self.running: dict[str, float] = {}
-        self._live = None
-
-    def __enter__(self):
-        if not self.enabled:
-            return self
-        from rich.live import Live
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
-            TimeRemainingColumn
-
-        self.progress = Progress(TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("elapsed"), TimeElapsedColumn(), TextColumn("ETA"),
-                                 TimeRemainingColumn(), console=self.console)
-        self.task = self.progress.add_task("runs", total=self.total)
-        self._live = Live(self._render(), console=self.console, refresh_per_second=2, transient=False)
-        self._live.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        if self._live is not None:
-            self._live.update(self._render())
-            self._live.__exit__(*exc)
-            self.console.print()
-        return False
-
-    def _render(self):
-        from rich.console import Group
-        from rich.table import Table
-
-        table = Table(title="finished runs", expand=False)
-        for col in ("run", "status", "scores", "wall s"):
-            table.add_column(col)
-        for spec, s in self.finished[-self.max_rows:]:
-            style = "green" if s.get("status") == "ok" else "red"
-            scores = ", ".join(f"{k} {v:.1f}" for k, v in s.get("scores", {}).items()) or (
-                (s.get("reason") or "").splitlines()[0][:60] if s.get("reason") else "")
-            wt = s.get("wall_time_s")
-            table.add_row(spec.key, f"[{style}]{s.get('status')}", scores, f"{wt:.0f}" if wt else "")
-        parts = [self.progress] if self.enabled else []
-        if self.running:
-            now = time.monotonic()
-            run_t = Table(title="in flight", expand=False)
-            run_t.add_column("run")
-            run_t.add_column("elapsed s")
-            for key, t0 in list(self.running.items())[: self.max_rows]:
-                run_t.add_row(key, f"{now - t0:.0f}")
-            parts.append(run_t)
-        parts.append(table)
-        return Group(*parts)
-
-    def started(self, spec: RunSpec) -> None:
-        self.running[spec.key] = time.monotonic()
-        self.refresh()
-
-    def done(self, spec: RunSpec, summary: dict) -> None:
-        self.running.pop(spec.key, None)
-        self.finished.append((spec, summary))
-        if self.enabled:
-            self.progress.advance(self.task)
-        if not self.enabled or not self.console.is_terminal:  # a log file: one line per finished run
-            scores = ", ".join(f"{k} {v:.1f}" for k, v in summary.get("scores", {}).items())
-            reason = (summary.get("reason") or "").strip().splitlines()
-            wt = summary.get("wall_time_s")
-            self.console.print(f"[{len(self.finished)}/{self.total}] {spec.key} {summary.get('status')} "
-                               f"{scores or (reason[0] if reason else '')} ({wt or 0:.0f} s)", highlight=False)
-        self.refresh()
-
-    def refresh(self) -> None:
-        if self._live is not None:
-            self._live.update(self._render())
 
 
 # -------------------------------------------------------------------------------------------------------- sweep
@@ -698,7 +366,7 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     console.print(f"done: {res.ok} ok, {res.failed} failed, {res.skipped} skipped, "
                   f"{len(res.not_implemented)} method(s) not implemented")
     if report:
-        from bench import report as report_mod
+        from bench.report import build as report_mod
 
         out = report_mod.generate(suite["name"], results_dir, profile=profile, console=console)
         console.print(f"report: {out['markdown']}  (tidy CSV: {out['csv']})")

@@ -19,7 +19,7 @@ class Agent:
 
     loss_module: LossModule
     optimizers: list[torch.optim.Optimizer]
-    policy: TensorDictModule
+    policy: TensorDictModule | None = None  # None for a trained part that does not act (e.g. a representation)
     target_updaters: list = field(default_factory=list)
     on_step: Callable[[int], None] | None = None
 

@@ -1,6 +1,6 @@
 """Where the runs of a sweep execute: one small interface, four back-ends.
 
-Every back-end runs the same pure job function (``bench.runner.execute(spec) -> summary``, which writes the run's
+Every back-end runs the same pure job function (``bench.suites.runner.execute(spec) -> summary``, which writes the run's
 record itself), so the runner only submits specs, waits for finished handles and reads their summaries:
 
 - ``local``          a ``concurrent.futures.ProcessPoolExecutor`` with the *spawn* context (default);
@@ -123,7 +123,7 @@ class LocalPoolExecutor(Executor):
             return
         # Stop our own worker processes. A terminal's Ctrl-C already reached them (same process group): give them
         # ``grace_s`` to unwind by themselves; then SIGINT the rest, so a run can save its checkpoint on
-        # KeyboardInterrupt (bench.train does when checkpoint_every > 0), for up to ``interrupt_s``; then terminate.
+        # KeyboardInterrupt (bench.experiments.maze2d does when checkpoint_every > 0), for up to ``interrupt_s``; then terminate.
         # In-flight runs leave no record (they are rerun next time); finished records are already on disk.
         procs = list(getattr(self._pool, "_processes", {}).values())
         self._pool.shutdown(wait=False, cancel_futures=True)
@@ -195,7 +195,7 @@ class SubmititExecutor(Executor):
                  slurm_extra: dict | None = None):
         import submitit
 
-        # the job pickles bench.runner.execute by reference: its process must find this repository
+        # the job pickles bench.suites.runner.execute by reference: its process must find this repository
         os.environ.update(_with_repo_on_pythonpath())
         self.cluster = cluster
         self.jobs = max(1, int(jobs))

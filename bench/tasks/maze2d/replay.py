@@ -23,7 +23,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage
 
-from bench.mazes import SUCCESS_RADIUS
+from bench.tasks.maze2d.mazes import SUCCESS_RADIUS
 
 TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "done"), "episode", "step",
                    "episode_end")

@@ -11,7 +11,7 @@ import platform
 import time
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, Callable
 
 SCHEMA_VERSION = 1  # docs/interfaces.md; bump when a record's meaning changes
 EXECUTION_KEYS = ("threads",)  # how a run executes, not what it computes: left out of the hash
@@ -29,16 +29,47 @@ def config_hash(cfg: dict) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def write_json_atomic(path: str | os.PathLike, payload: Any) -> None:
-    """Write to a temporary file in the same folder, fsync, rename: a reader never sees a half-written record."""
+def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], binary: bool = False) -> None:
+    """The suite's one durable write: ``write(handle)`` into a temporary file in the same folder, fsync, rename
+    over ``path``, fsync the folder. A reader never sees a half-written file; on any error the temporary file is
+    removed and ``path`` is untouched."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
-    with open(tmp, "w") as handle:
-        json.dump(payload, handle, indent=1, default=str)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb" if binary else "w") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    try:
+        folder = os.open(path.parent, os.O_RDONLY)
+    except OSError:  # a folder that cannot be opened (some filesystems): the rename is still atomic
+        return
+    try:
+        os.fsync(folder)
+    except OSError:
+        pass
+    finally:
+        os.close(folder)
+
+
+def write_json_atomic(path: str | os.PathLike, payload: Any) -> None:
+    """``payload`` as indented JSON at ``path``, written with :func:`atomic_write`."""
+    atomic_write(path, lambda handle: json.dump(payload, handle, indent=1, default=str))
+
+
+def write_record(path: str | os.PathLike, record: dict) -> Path:
+    """Write a run's record; a failed one never replaces a record already at ``path`` (it goes beside it, as
+    ``<name>.failed.json``). Returns where it went."""
+    path = Path(path)
+    if record.get("status") != "ok" and path.exists():
+        path = path.with_name(path.stem + ".failed.json")
+    write_json_atomic(path, record)
+    return path
 
 
 def read_record(path: str | os.PathLike) -> dict | None:

@@ -16,7 +16,7 @@ Outputs:
   Other profiles found get ``<results>/<suite>-<profile>.md``.
 
 Suites laid out otherwise use the same tables through a few optional suite keys: ``tasks`` / ``column_noun`` (columns
-that are not mazes, bench.runner.load_suite), ``column_labels`` (column headers), ``group_label`` (a column showing
+that are not mazes, bench.suites.suites.load_suite), ``column_labels`` (column headers), ``group_label`` (a column showing
 each method's ``group``), ``seed_table_layout`` (a seed table with other column names, mapped onto
 setting/maze/method/mean/std by :func:`canonical_seed_table`, each method's row chosen by its ``seed_row``), a
 method's ``module`` (where its "Deviations" docstring section lives) and ``setting_notes`` (a module whose
@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench import runner, stats
+from bench.suites import suite as suites
+from bench.report import stats
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 PROFILE_ORDER = ("paper", "quick", "smoke")
@@ -50,16 +51,16 @@ BOOTSTRAP_REPS = 5000
 def load_records(results_dir: str | Path, suite: str) -> tuple[list[dict], dict]:
     """``(records, problems)``: current-schema ok/failed records (each with ``_path``), and lists of the rest."""
     root = Path(results_dir) / "runs" / suite
-    schema = runner.current_schema()
+    schema = suites.current_schema()
     records, problems = [], {"corrupt": [], "schema": [], "side": []}
     for path in sorted(root.rglob("*.json")) if root.exists() else []:
         rel = str(path.relative_to(Path(results_dir)))
         if any(part.endswith(".work") for part in path.relative_to(root).parts[:-1]):
             continue  # a run's working folder (logs, checkpoints)
         if path.name.endswith(".failed.json"):
-            problems["side"].append(rel)  # bench.train's failed retry beside a record it would not replace
+            problems["side"].append(rel)  # bench.experiments.maze2d's failed retry beside a record it would not replace
             continue
-        rec = runner.read_record(path)
+        rec = suites.read_record(path)
         if rec is None:
             problems["corrupt"].append(rel)
             continue
@@ -125,7 +126,7 @@ def seed_average(seed: pd.DataFrame | None, setting: str, mazes: list[str], meth
 
 def module_exists(algo: str | None, module: str | None = None) -> bool:
     """Whether the method's module file exists (``module``, else the registry's; algos/__init__.py imports none)."""
-    module = runner.method_module(algo, module) if algo else None
+    module = suites.method_module(algo, module) if algo else None
     try:
         return module is not None and importlib.util.find_spec(module) is not None
     except (ImportError, ValueError):
@@ -149,7 +150,7 @@ def tidy(records: list[dict], suite: dict) -> pd.DataFrame:
                 rows.append({"suite": suite["name"], "method": method, "algo": rec.get("algo"),
                              "maze": rec.get("maze"), "profile": rec.get("profile"), "seed": rec.get("seed"),
                              "protocol": proto, "metric": metric, "value": float(value),
-                             "config_hash": runner.record_hash(rec), "wall_time_s": rec.get("wall_time_s"),
+                             "config_hash": suites.record_hash(rec), "wall_time_s": rec.get("wall_time_s"),
                              "record": rec.get("_path")})
     cols = ["suite", "method", "algo", "maze", "profile", "seed", "protocol", "metric", "value", "config_hash",
             "wall_time_s", "record"]
@@ -435,7 +436,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
     agg = aggregate_rows(suite, records, reps=reps)
     seeds = sorted({r.get("seed") for r in ok})
     compute = sum(float(r.get("wall_time_s") or 0.0) for r in records)
-    report_cmd = " ".join([runner.CLI, "report", "--suite", shlex.quote(suite["name"]), "--results-dir",
+    report_cmd = " ".join([suites.CLI, "report", "--suite", shlex.quote(suite["name"]), "--results-dir",
                            shlex.quote(str(results_dir)), "--profile", profile])
     sweep_cmds = Counter((r.get("runner") or {}).get("command") or "" for r in records)
     noun = suite["column_noun"]
@@ -500,7 +501,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
         L += ["## Records not used", ""]
         L += [f"- `{p}`: unreadable or partial" for p in problems["corrupt"]]
         L += [f"- `{p}`: a failed attempt written beside an existing record" for p in problems["side"]]
-        L += [f"- `{p}`: schema {s!r}, current is {runner.current_schema()}" for p, s in problems["schema"]]
+        L += [f"- `{p}`: schema {s!r}, current is {suites.current_schema()}" for p, s in problems["schema"]]
         L.append("")
     L += setting_markdown(suite)
     L += deviations_markdown(suite, records)
@@ -511,7 +512,7 @@ def setting_markdown(suite: dict) -> list[str]:
     """The suite's "Differences from the paper" section (``setting_notes``: the module whose docstring holds it)."""
     if not suite.get("setting_notes"):
         return []
-    text = runner.module_section(suite["setting_notes"], "Differences from the paper")
+    text = suites.module_section(suite["setting_notes"], "Differences from the paper")
     if not text:
         return ["## What differs from the paper's setting", "",
                 f"No \"Differences from the paper\" section in `{suite['setting_notes']}`'s docstring.", ""]
@@ -535,7 +536,7 @@ def deviations_markdown(suite: dict, records: list[dict]) -> list[str]:
             if len(texts) > 1:
                 source += f" ({len(texts)} different versions among the runs; the most common shown)"
         else:
-            text = runner.deviations_section(algo, method.get("module"))
+            text = suites.deviations_section(algo, method.get("module"))
             source = "from the module's current source (not recorded with the runs)"
         L.append(f"### {method['display']} (`{algo}`)")
         L.append("")
@@ -564,7 +565,7 @@ def deviations_markdown(suite: dict, records: list[dict]) -> list[str]:
 def generate(suite_name: str, results_dir: str | Path = "results", profile: str | None = None, console=None,
              reps: int = BOOTSTRAP_REPS) -> dict:
     """Write ``<results>/<suite>.csv`` and the Markdown report(s); returns their paths."""
-    suite = runner.load_suite(suite_name)
+    suite = suites.load_suite(suite_name)
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     records, problems = load_records(results_dir, suite["name"])
@@ -575,7 +576,7 @@ def generate(suite_name: str, results_dir: str | Path = "results", profile: str 
     found = sorted({r.get("profile") for r in records if r.get("profile")},
                    key=lambda p: PROFILE_ORDER.index(p) if p in PROFILE_ORDER else 99)
     if profile is not None:
-        runner.check_profile(suite, profile)
+        suites.check_profile(suite, profile)
         main_profile = profile
     else:
         main_profile = found[0] if found else suite["profiles"][0]
@@ -595,7 +596,7 @@ def generate(suite_name: str, results_dir: str | Path = "results", profile: str 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    parser.add_argument("--suite", required=True, help=f"suite name ({', '.join(runner.available_suites())})")
+    parser.add_argument("--suite", required=True, help=f"suite name ({', '.join(suites.available_suites())})")
     parser.add_argument("--results-dir", default="results")
     parser.add_argument("--profile", default=None,
                         help="profile of the main report (default: the largest on disk: paper > quick > smoke)")
@@ -608,7 +609,7 @@ def main(args: argparse.Namespace, console=None) -> int:
     console = console or Console(stderr=True)
     try:
         out = generate(args.suite, args.results_dir, profile=getattr(args, "profile", None), console=console)
-    except runner.UsageError as e:
+    except suites.UsageError as e:
         console.print(f"[red]error: {e}")
         return 2
     console.print(f"{out['records']} records -> {out['markdown']} and {out['csv']}")

@@ -15,7 +15,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from bench.mazes import SUCCESS_RADIUS, get_maze
+from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, get_maze
 
 
 @dataclass
@@ -25,13 +25,20 @@ class Task:
     goal_xy: tuple[float, float] | None = None  # None: the goal cell's centre with the env's own ±0.25 noise
 
 
+def make_env(maze: str, **kwargs):
+    """A gymnasium-robotics PointMaze env (the unwrapped MuJoCo env; time limits are the caller's)."""
+    import gymnasium as gym
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    return gym.make(get_maze(maze).gym_id, **kwargs)
+
+
 _POOL: dict[str, list] = {}  # idle sub-envs per maze: building one compiles its MuJoCo model (~70 ms)
 
 
 def _acquire(maze: str, count: int) -> list:
     """``count`` sub-envs of ``maze``; idle ones of other mazes are dropped (each holds ~12 MB of MuJoCo memory)."""
-    from bench.datasets import make_env
-
     for other in [m for m in _POOL if m != maze]:
         del _POOL[other]
     idle = _POOL.setdefault(maze, [])

@@ -18,8 +18,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from bench.envs import PointMazeBatchEnv, Task
-from bench.mazes import WaypointController, get_maze
+from bench.tasks.maze2d.envs import PointMazeBatchEnv, Task
+from bench.tasks.maze2d.mazes import WaypointController, get_maze
 
 PROTOCOLS = ("single_goal", "multi_goal", "ogbench_tasks")
 REFERENCE_SEED = 123  # Minari's first reset seed for reference scores

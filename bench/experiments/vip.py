@@ -3,7 +3,7 @@
 ``resolve(method, task, profile, seed, overrides) -> cfg`` and ``run(cfg, record_path) -> record``:
 
 1. **Representation** (``repr.kind`` / ``repr.source`` from the method): VIP (:class:`algos.vip.VIPLoss`) or R3M
-   without language (:class:`algos.r3m.R3MLoss`) on the action-free corpus (:mod:`bench.vip_data`), VIP on the
+   without language (:class:`algos.r3m.R3MLoss`) on the action-free corpus (:mod:`bench.tasks.fetch.data`), VIP on the
    task's demo videos only (In-Domain), or none (Scratch-BC). The encoder is cached under
    ``<cache dir>/<kind>-<source>-<key>.pt`` with key = sha256(data set checksums, repr config, seed), so the four
    tasks × the policy methods of one seed pre-train each corpus representation once (a lock file beside it makes
@@ -29,12 +29,12 @@ Record (results/runs/vip_offline_rl/<method>/<task>/<profile>-seed<k>.json)::
      "curve": [{"phase": "repr" | "policy", "step": k, "loss_...": ...}], "failure": null | {...},
      "versions": {...}, "device": "cpu", "threads": 1, "wall_time_s": ...}
 
-As a runner suite (bench/suites/vip_offline_rl.json, ``"backend": "bench.vip_train:BACKEND"``): ``python -m bench
+As a runner suite (bench/suites/vip_offline_rl.json, ``"backend": "bench.experiments.vip:BACKEND"``): ``python -m bench
 sweep --suite vip_offline_rl --profile quick --seeds 0,`` resolves every (method, task, seed) with :func:`resolve`,
 builds the missing data sets once in the parent (:func:`prepare`), runs :func:`run` per job and writes
 ``results/vip_offline_rl.md``; resuming, config hashes and failed records are the runner's (bench/runner.py).
 
-CLI (one run): ``python -m bench.vip_train --method vip_rwr --task reach --profile quick --seed 0 --set
+CLI (one run): ``python -m bench.experiments.vip --method vip_rwr --task reach --profile quick --seed 0 --set
 repr.steps=3000 --out results/runs/...json``.
 
 Differences from the paper's setting:
@@ -44,7 +44,7 @@ The report quotes this section; the seed's numbers stand beside ours for orienta
 - **Tasks**: four simulated Fetch tasks (gymnasium-robotics v4 Reach / Push / PickAndPlace / Slide in MuJoCo),
   each one fixed-goal task instance with varied initial states, instead of the paper's four real-robot tasks on a
   Franka arm (CloseDrawer, PushBottle, PlaceMelon, FoldTowel). Columns are paired with the seed's only for
-  orientation: Slide is the task with failure demos, as CloseDrawer is in the seed (``bench.vip_data.FAILURE_TASK``);
+  orientation: Slide is the task with failure demos, as CloseDrawer is in the seed (``bench.tasks.fetch.data.FAILURE_TASK``);
   Push ↔ PushBottle and PickAndPlace ↔ PlaceMelon by name; Reach ↔ FoldTowel is the pair left over. The tasks
   differ, so no cell is a like-for-like comparison.
 - **Observations**: 64-px RGB renders (goal marker hidden) + 10-d proprioception; actions [dx, dy, dz, gripper]
@@ -72,9 +72,7 @@ import fcntl
 import hashlib
 import json
 import math
-import os
 import time
-import traceback
 from pathlib import Path
 from typing import Iterable
 
@@ -85,10 +83,13 @@ from torch import nn
 
 from algos import r3m as r3m_mod
 from algos import vip as vip_mod
-from bench import fetch, runner, vip_data
-from bench.config import apply_override
-from bench.datasets import dataset_root
-from bench.records import SCHEMA_VERSION, config_hash, package_versions, write_json_atomic
+from bench.core import loop
+from bench.core.agent import Agent
+from bench.core.config import apply_override
+from bench.core.records import SCHEMA_VERSION, atomic_write, config_hash, package_versions, write_record
+from bench.tasks.fetch import data as vip_data
+from bench.tasks.fetch import envs as fetch
+from bench.tasks.maze2d.datasets import dataset_root
 
 SUITE = "vip_offline_rl"
 METHODS = {
@@ -165,9 +166,9 @@ class Precomputed(nn.Module):
         return z
 
 
-def _seed_all(seed: int) -> torch.Generator:
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
+def _seeded_generator(seed: int) -> torch.Generator:
+    """Seed the global generators (bench.core.loop.seed_everything) and return a generator of the same seed."""
+    loop.seed_everything(seed)
     return torch.Generator().manual_seed(seed)
 
 
@@ -183,19 +184,6 @@ def _repr_videos(cfg):
     else:
         data, manifest = vip_data.load_demos(cfg["task"], d["profile"], d["seed"], d["root"])
     return data["frames"], data["length"], {manifest["name"]: manifest["sha256"]["frames"]}
-
-
-def log_step(sums: dict, out, curve: list, phase: str, step: int, steps: int, log_every: int) -> bool:
-    """Add one step's outputs to ``sums``; every ``log_every`` steps (and at the last) append their means to
-    ``curve`` and empty ``sums``. Returns whether it appended."""
-    for k in out.keys():
-        sums[k] = sums.get(k, 0.0) + float(out[k].detach())
-    if (step + 1) % log_every and step + 1 != steps:
-        return False
-    n = (step % log_every) + 1
-    curve.append({"phase": phase, "step": step + 1, **{k: v / n for k, v in sums.items()}})
-    sums.clear()
-    return True
 
 
 @contextlib.contextmanager
@@ -226,7 +214,7 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
             encoder.load_state_dict(state["encoder"])
             return encoder, {"cached": True, "path": str(path), "train_s": state["train_s"], "sources": sources}, \
                 state["curve"]
-        generator = _seed_all(int(cfg["seed"]) * 1000 + 1)
+        generator = _seeded_generator(int(cfg["seed"]) * 1000 + 1)
         common = {"num_negatives": int(r["num_negatives"]), "l1_weight": float(r["l1_weight"]),
                   "l2_weight": float(r["l2_weight"]), "crop_scale": r["crop_scale"], "generator": generator}
         if r["kind"] == "vip":
@@ -235,31 +223,19 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
         else:
             loss = r3m_mod.R3MLoss(encoder, **common)
             sample = r3m_mod.sample_r3m_batch
-        optim = torch.optim.Adam(encoder.parameters(), lr=float(r["lr"]))
-        steps, B, log_every = int(r["steps"]), int(r["batch_size"]), max(int(r["log_every"]), 1)
-        curve, sums, started = [], {}, time.perf_counter()
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-        with Progress(TextColumn(f"[bold]{r['kind']} on {where}[/]"), BarColumn(), MofNCompleteColumn(),
-                      TimeRemainingColumn(), disable=quiet) as progress:
-            bar = progress.add_task("repr", total=steps)
-            for step in range(steps):
-                batch = sample(videos, lengths, B, generator)
-                out = loss(TensorDict(batch, batch_size=[B]))
-                total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
-                if not torch.isfinite(total):
-                    raise FloatingPointError(f"representation loss is {float(total)} at step {step}")
-                optim.zero_grad(set_to_none=True)
-                total.backward()
-                optim.step()
-                if log_step(sums, out, curve, "repr", step, steps, log_every):
-                    progress.update(bar, completed=step + 1)
+        agent = Agent(loss_module=loss, optimizers=[torch.optim.Adam(encoder.parameters(), lr=float(r["lr"]))])
+        steps, B = int(r["steps"]), int(r["batch_size"])
+        checkpoint = loop.Checkpoint(path.with_name(f".{path.stem}.checkpoint.pt"), max(steps // 10, 1), key,
+                                     generators=[generator])
+        started = time.perf_counter()
+        curve, _ = loop.train(agent, lambda: TensorDict(sample(videos, lengths, B, generator), batch_size=[B]),
+                              steps, label=f"{r['kind']} on {where}", log_every=int(r["log_every"]), phase="repr",
+                              checkpoint=checkpoint, quiet=quiet)
         train_s = time.perf_counter() - started
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        torch.save({"encoder": encoder.state_dict(), "curve": curve, "train_s": train_s, "repr": body,
-                    "sources": sources, "seed": cfg["seed"]}, tmp)
-        os.replace(tmp, path)
+        state = {"encoder": encoder.state_dict(), "curve": curve, "train_s": train_s, "repr": body,
+                 "sources": sources, "seed": cfg["seed"]}
+        atomic_write(path, lambda handle: torch.save(state, handle), binary=True)
+        checkpoint.remove()
         return encoder, {"cached": False, "path": str(path), "train_s": train_s, "sources": sources}, curve
 
 
@@ -271,7 +247,7 @@ def embed(encoder: nn.Module, frames: torch.Tensor, chunk: int = 256) -> torch.T
     return out.reshape(*frames.shape[:-3], out.shape[-1])
 
 
-def train_policy(cfg, demos: TensorDict, encoder: nn.Module | None, generator: torch.Generator):
+def train_policy(cfg, demos: TensorDict, encoder: nn.Module | None, generator: torch.Generator, quiet: bool = True):
     """Fit the policy on the demos; returns ``(policy net for pixels, curve, info)``."""
     p = cfg["policy"]
     N, T1 = demos["frames"].shape[:2]
@@ -300,20 +276,18 @@ def train_policy(cfg, demos: TensorDict, encoder: nn.Module | None, generator: t
 
     loss = vip_mod.RWRLoss(TensorDictModule(net, in_keys=["pixels", "proprio"], out_keys=["action"]),
                            tau=float(p["tau"]))
-    optim = torch.optim.Adam([q for q in net.parameters() if q.requires_grad], lr=float(p["lr"]))
-    steps, B, log_every = int(p["steps"]), int(p["batch_size"]), max(int(p["log_every"]), 1)
-    curve, sums = [], {}
-    net.train()
-    for step in range(steps):
+    agent = Agent(loss_module=loss,
+                  optimizers=[torch.optim.Adam([q for q in net.parameters() if q.requires_grad], lr=float(p["lr"]))])
+    steps, B = int(p["steps"]), int(p["batch_size"])
+
+    def sample() -> TensorDict:
         idx = torch.randint(N * T, (B,), generator=generator)
-        out = loss(TensorDict({"pixels": inputs[idx], "proprio": proprio[idx], "action": action[idx],
-                               "reward": reward[idx]}, batch_size=[B]))
-        if not torch.isfinite(out["loss_rwr"]):
-            raise FloatingPointError(f"policy loss is {float(out['loss_rwr'])} at step {step}")
-        optim.zero_grad(set_to_none=True)
-        out["loss_rwr"].backward()
-        optim.step()
-        log_step(sums, out, curve, "policy", step, steps, log_every)
+        return TensorDict({"pixels": inputs[idx], "proprio": proprio[idx], "action": action[idx],
+                           "reward": reward[idx]}, batch_size=[B])
+
+    net.train()
+    curve, _ = loop.train(agent, sample, steps, label=f"policy {cfg['method']} {cfg['task']}",
+                          log_every=int(p["log_every"]), phase="policy", quiet=quiet)
     if encoder is not None:
         net.encoder = encoder  # same head, now reading pixels through the frozen encoder
     net.eval()
@@ -376,8 +350,8 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
             record["data"].update(repr_info.pop("sources"))
             record["curve"] += repr_curve
         phase = "policy"
-        generator = _seed_all(int(cfg["seed"]) * 1000 + 2)
-        net, policy_curve, policy_info = train_policy(cfg, demos, encoder, generator)
+        generator = _seeded_generator(int(cfg["seed"]) * 1000 + 2)
+        net, policy_curve, policy_info = train_policy(cfg, demos, encoder, generator, quiet=quiet)
         record["curve"] += policy_curve
         phase = "eval"
         eval_started = time.perf_counter()
@@ -390,18 +364,11 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
                              "rollouts": n, "episode_success": episodes, "repr": repr_info,
                              "policy": policy_info, "eval_s": time.perf_counter() - eval_started}
         record["status"] = "ok"
-    except Exception as error:  # noqa: BLE001 - every failure becomes a failed record, then re-raised
+    except Exception as error:  # noqa: BLE001 - every failure becomes the job's failed record, phase kept
         record["status"] = "failed"
-        record["failure"] = {"phase": phase, "reason": f"{type(error).__name__}: {error}",
-                             "traceback": traceback.format_exc()[-4000:]}
-        record["wall_time_s"] = time.perf_counter() - started
-        target = record_path
-        if record_path.exists():
-            target = record_path.with_name(record_path.stem + ".failed.json")  # never replace a record
-        write_json_atomic(target, record)
-        raise
+        record["failure"] = loop.failure(error, phase)
     record["wall_time_s"] = time.perf_counter() - started
-    write_json_atomic(record_path, record)
+    write_record(record_path, record)
     return record
 
 
@@ -425,11 +392,10 @@ def prepare(specs: list, console) -> None:
         vip_data.ensure(profile, seed, root=root, tasks=ordered, quiet=True)
 
 
-BACKEND = runner.Backend(resolve=resolve, job="bench.vip_train:run", implemented=implemented, prepare=prepare)
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.vip_train", description="one VIP-table run")
+    parser = argparse.ArgumentParser(prog="python -m bench.experiments.vip", description="one VIP-table run")
     parser.add_argument("--method", required=True)
     parser.add_argument("--task", required=True)
     parser.add_argument("--profile", default="quick")
@@ -440,6 +406,9 @@ def main(argv=None) -> None:
     cfg = resolve(args.method, args.task, args.profile, args.seed, args.overrides)
     out = args.out or f"results/runs/{SUITE}/{cfg['method']}/{cfg['task']}/{cfg['profile']}-seed{cfg['seed']}.json"
     record = run(cfg, out, quiet=False)
+    if record["status"] != "ok":
+        raise SystemExit(f"{cfg['method']} {cfg['task']} s{cfg['seed']}: failed in {record['failure']['phase']}: "
+                         f"{record['failure']['reason']}")
     m = record["metrics"]
     print(f"{cfg['method']} {cfg['task']} s{cfg['seed']}: success {m['success']:.1f}% ± {m['success_se']:.1f} "
           f"over {m['rollouts']} rollouts; {record['wall_time_s']:.0f} s (repr cached: {m['repr']['cached']}) "

@@ -1,6 +1,6 @@
 """Data for the VIP few-shot offline RL table (Fetch, simulation): per-task demo sets and the pre-training corpus.
 
-**Tasks.** The four Fetch tasks of :mod:`bench.fetch`, each turned into one *fixed-goal* task instance (like the
+**Tasks.** The four Fetch tasks of :mod:`bench.tasks.fetch.envs`, each turned into one *fixed-goal* task instance (like the
 seed's real-robot tasks: one goal, varied initial states), because the policies see no goal input — only
 [φ(o), proprioception]. :func:`make_task_env` wraps a Fetch env: after every reset the goal is ``TASK_GOALS[task]``
 (an offset from the robot's initial gripper position); object positions are randomised by the env as usual; Reach,
@@ -9,7 +9,7 @@ random direction, not recorded) so that starts vary. Success = Fetch's own ``is_
 5 cm of the goal).
 
 **Demo sets** (one per task; what the policies are fitted on, and what In-Domain VIP pre-trains on). Scripted noisy
-experts (:mod:`bench.fetch`, N(0, σ²) action noise, σ = ``DEMO_NOISE``) on the fixed-goal env. Episodes are screened
+experts (:mod:`bench.tasks.fetch.envs`, N(0, σ²) action noise, σ = ``DEMO_NOISE``) on the fixed-goal env. Episodes are screened
 without rendering (cheap), the first ``n_success`` successful episode seeds kept (and, for the task with failures,
 the first failed ones), then only those are re-rolled with rendering; the re-rolled success flag must equal the
 screened one (the build checks it). The 10 + 20 task is Slide: 10 successes + 10 of the noisy expert's own failures
@@ -38,7 +38,7 @@ a mismatch, naming the rebuild command. Keys (N episodes, T = 50 steps, frames C
 | ``is_success`` | ✓ | | [N, T] bool |
 | ``success`` | ✓ | | [N] bool (at the last step) |
 
-Build: ``python -m bench.vip_data build --profile quick --seed 0`` (``--what demos|corpus|all``, ``--tasks``).
+Build: ``python -m bench.tasks.fetch.data build --profile quick --seed 0`` (``--what demos|corpus|all``, ``--tasks``).
 """
 from __future__ import annotations
 
@@ -54,8 +54,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from bench import fetch
-from bench.datasets import dataset_root
+from bench.tasks.fetch import envs as fetch
+from bench.tasks.maze2d.datasets import dataset_root
 
 RECIPE = "vip-fetch-fixed-goal"
 RECIPE_VERSION = 1
@@ -82,7 +82,7 @@ SEED_STRIDE = 10_000_000
 TASK_STRIDE = 1_000_000
 DEMO_SEED_OFFSET = 0
 CORPUS_SEED_OFFSET = 500_000  # inside each task's block; demos use [0, 500k), the corpus [500k, 1M)
-EVAL_SEED_OFFSET = 900_000_000  # evaluation episodes (bench.vip_train), far from both
+EVAL_SEED_OFFSET = 900_000_000  # evaluation episodes (bench.experiments.vip), far from both
 
 PROFILES = {
     # demos: successes per task (the failure task: its own counts); corpus: episodes per task per kind
@@ -388,9 +388,9 @@ def build_command(name: str) -> str:
     manifest_hint = name.split("-")
     profile, seed = manifest_hint[-2], manifest_hint[-1][1:]
     if manifest_hint[2] == "corpus":
-        return f"python -m bench.vip_data build --what corpus --profile {profile} --seed {seed}"
+        return f"python -m bench.tasks.fetch.data build --what corpus --profile {profile} --seed {seed}"
     task = next(t for t in TASK_NAMES if t.replace("_", "") == manifest_hint[2])
-    return f"python -m bench.vip_data build --what demos --tasks {task} --profile {profile} --seed {seed}"
+    return f"python -m bench.tasks.fetch.data build --what demos --tasks {task} --profile {profile} --seed {seed}"
 
 
 def _load(name: str, keys, root=None) -> tuple[TensorDict, dict]:
@@ -445,7 +445,7 @@ def ensure(profile: str, seed: int = 0, root=None, tasks=TASK_NAMES, quiet: bool
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.vip_data", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.tasks.fetch.data", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     b = sub.add_parser("build", help="build demo sets and/or the corpus")
     b.add_argument("--profile", default="quick", choices=list(PROFILES))

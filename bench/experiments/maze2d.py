@@ -1,0 +1,200 @@
+"""The Maze2D experiment: one method of ``algos`` trained offline on a PointMaze dataset, scored in MuJoCo.
+
+The default backend of the runner (a suite without ``"backend"``): :func:`resolve` gives one run's config (the
+method's profile over :func:`base_config`, then dotted overrides), :func:`run` trains it in the one loop
+(bench/core/loop.py) on the goal-conditioned sampler and evaluates it under every protocol → an atomic result
+record; :func:`implemented` and :func:`prepare` (build the datasets once, before the jobs) complete the backend.
+A NaN/inf loss marks the run failed with its step; nothing already written is overwritten by a failure.
+"""
+from __future__ import annotations
+
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Iterable
+
+import torch
+
+import algos
+from bench.core import loop
+from bench.core.config import apply_override, check_profile, deep_merge
+from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, write_record
+from bench.tasks.maze2d import datasets, evaluate
+from bench.tasks.maze2d.datasets import PROFILE_SIZES
+from bench.tasks.maze2d.mazes import MAZES, get_maze
+from bench.tasks.maze2d.replay import GoalConditionedSampler
+
+
+
+# ------------------------------------------------------------------------------------------------ config
+# Shared defaults per profile; an algorithm's profile is merged over these.
+_EVAL_EPISODES = {"paper": 500, "quick": 500, "smoke": 10}
+_CURVE_EPISODES = {"paper": 100, "quick": 50, "smoke": 5}
+
+
+def base_config(profile: str) -> dict:
+    """The task's shared defaults; a method's profile is merged over them."""
+    return {
+        "schema": SCHEMA_VERSION,
+        "device": "cpu",
+        "threads": 1,
+        "dataset": {"size": None, "seed": 0, "root": None},
+        "train": {"steps": 1000, "batch_size": 256, "eval_every": 0, "log_every": 100, "checkpoint_every": 0},
+        "sampler": {"goals": {}, "success_radius": 0.45},
+        "eval": {"protocols": None, "episodes": _EVAL_EPISODES[profile],  # None: every protocol the maze has
+                 "curve_episodes": _CURVE_EPISODES[profile], "seed": 10_000},
+        "logger": {"backend": "csv"},
+    }
+
+
+
+
+def optional_keys(algo: str | None) -> dict:
+    """An algorithm module's ``OPTIONAL_CONFIG``: dotted keys that may be set from the command line although no
+    profile lists them (their documented off value is what the module uses when they are absent)."""
+    if not algo:
+        return {}
+    module, _ = algos.get(algo)
+    return getattr(module, "OPTIONAL_CONFIG", {})
+
+
+
+
+def resolve(algo: str, maze: str, profile: str, seed: int = 0, overrides: Iterable[str] = ()) -> dict:
+    """The full config of one run (algorithm profile over the shared base, then the overrides)."""
+    _, profiles = algos.get(algo)
+    get_maze(maze)
+    check_profile(profile)
+    if profile not in profiles:
+        raise ValueError(f"algorithm {algo!r} has no profile {profile!r}; valid: {', '.join(profiles)}")
+    cfg = deep_merge(base_config(profile), profiles[profile])
+    cfg.update({"algo": algo, "maze": maze, "profile": profile, "seed": int(seed)})
+    cfg["dataset"]["size"] = cfg["dataset"]["size"] or PROFILE_SIZES[profile][maze]
+    for assignment in overrides:
+        apply_override(cfg, assignment, optional_keys(algo))
+    if cfg["maze"] not in MAZES:
+        raise ValueError(f"unknown maze {cfg['maze']!r}; valid: {', '.join(MAZES)}")
+    if cfg["eval"]["protocols"] is None:
+        has_tasks = bool(MAZES[cfg["maze"]].ogbench_tasks)
+        cfg["eval"]["protocols"] = ["single_goal", "multi_goal"] + (["ogbench_tasks"] if has_tasks else [])
+    return cfg
+
+
+def resolve_goal_specs(cfg: dict) -> dict[str, dict]:
+    """``{"kind": "eval_goal"}`` becomes the maze's fixed single-goal xy."""
+    maze = get_maze(cfg["maze"])
+    goals = {}
+    for name, spec in cfg["sampler"]["goals"].items():
+        if spec.get("kind") == "eval_goal":
+            spec = {"kind": "fixed", "xy": maze.cell_to_xy(maze.eval_goal_cell).tolist()}
+        goals[name] = spec
+    return goals
+
+
+def evaluate_all(agent, cfg: dict, episodes: int, local_ref: dict, device) -> dict:
+    agent.policy.eval()
+    metrics = {}
+    for protocol in cfg["eval"]["protocols"]:
+        metrics[protocol] = evaluate.evaluate(agent.policy, cfg["maze"], protocol, episodes, seed=cfg["eval"]["seed"],
+                                              local_ref=local_ref, device=device)
+    agent.policy.train()
+    return metrics
+
+
+def _curve_point(metrics: dict) -> dict:
+    point = {}
+    for protocol, values in metrics.items():
+        for key in ("normalized_d4rl", "success"):
+            if key in values:
+                point[f"eval/{protocol}/{key}"] = values[key]
+    return point
+
+
+# ------------------------------------------------------------------------------------------------ run
+def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
+    """Train and evaluate one configuration; write and return its result record."""
+    record_path = Path(record_path)
+    work_dir = record_path.with_name(record_path.stem + ".work")
+    cfg_hash = config_hash(cfg)
+    device = torch.device(cfg["device"])
+    torch.set_num_threads(int(cfg["threads"]))
+    loop.seed_everything(cfg["seed"])
+    started = time.perf_counter()
+
+    for protocol in cfg["eval"]["protocols"]:
+        evaluate.check_protocol(protocol)
+    name = datasets.dataset_name(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]))
+    data = datasets.load(name, device=device, root=cfg["dataset"]["root"])
+    manifest = datasets.read_manifest(name, cfg["dataset"]["root"])
+    local_ref = manifest["reference_scores"]["local"]
+
+    module, _ = algos.get(cfg["algo"])
+    obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
+    agent = module.make_agent(cfg, obs_dim, obs_dim, act_dim, device)
+    train = cfg["train"]
+    sampler = GoalConditionedSampler(data, resolve_goal_specs(cfg), train["batch_size"], seed=cfg["seed"],
+                                     success_radius=cfg["sampler"]["success_radius"], device=device)
+    del data
+
+    checkpoint = loop.Checkpoint(work_dir / "checkpoint.pt", int(train.get("checkpoint_every", 0)), cfg_hash,
+                            generators=[sampler.generator])
+    if not checkpoint.path.exists() and (work_dir / "logs").exists():
+        shutil.rmtree(work_dir / "logs")  # a fresh run: logs of an earlier (other-config) run must not be appended to
+    label = f"{cfg['algo']}-{cfg['maze']}-{cfg['profile']}-seed{cfg['seed']}"
+    logger = loop.make_logger(cfg["logger"]["backend"], label, work_dir / "logs", cfg)
+
+    record = {"schema": SCHEMA_VERSION, "status": "running", "algo": cfg["algo"], "maze": cfg["maze"],
+              "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "config_hash": cfg_hash,
+              "dataset": {"name": name, "flat_sha256": manifest["flat_sha256"]}, "metrics": {}, "curve": [],
+              "failure": None, "versions": package_versions(), "device": loop.device_description(device),
+              "threads": int(cfg["threads"]), "resumed_from_step": 0}
+    steps = int(train["steps"])
+    try:
+        curve, record["resumed_from_step"] = loop.train(
+            agent, sampler.sample, steps, label=f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}",
+            log_every=int(train["log_every"]), eval_every=int(train["eval_every"]), checkpoint=checkpoint,
+            evaluate=lambda step: _curve_point(evaluate_all(agent, cfg, cfg["eval"]["curve_episodes"], local_ref,
+                                                            device)),
+            logger=logger, quiet=quiet)
+        record["curve"] = curve
+        if not quiet:
+            print(f"{label}: evaluating ({', '.join(cfg['eval']['protocols'])}; {cfg['eval']['episodes']} episodes "
+                  "each)", file=sys.stderr)
+        record["metrics"] = evaluate_all(agent, cfg, cfg["eval"]["episodes"], local_ref, device)
+        record["curve"].append({"step": steps, **_curve_point(record["metrics"])})
+        record["status"] = "ok"
+        record["train_steps_done"] = steps
+    except loop.NonFiniteLoss as error:
+        record["status"] = "failed"
+        record["failure"] = loop.failure(error)
+        record["train_steps_done"] = error.step
+    # On Ctrl-C nothing new is saved: an interrupt can land mid-update; the last periodic checkpoint is consistent.
+    record["wall_time_s"] = time.perf_counter() - started
+    write_record(record_path, record)
+    if record["status"] == "ok":
+        checkpoint.remove()
+    return record
+
+
+# ------------------------------------------------------------------------------------------------ backend
+def implemented(algo: str | None) -> tuple[bool, str]:
+    if not algo:
+        return False, "not implemented (no algorithm in the suite: algo is null)"
+    try:
+        algos.get(algo)
+    except (ImportError, ModuleNotFoundError, ValueError) as e:
+        return False, f"not implemented ({type(e).__name__}: {e})"
+    return True, ""
+
+
+def prepare(specs: list, console) -> None:
+    """Build every dataset the runs need, once, here in the parent (jobs running side by side must not race to
+    build the same dataset)."""
+    needed = {}
+    for spec in specs:
+        d = spec.cfg.get("dataset") or {}
+        needed[(spec.maze, int(d.get("size")), int(d.get("seed", 0)), d.get("root"))] = None
+    for maze, size, seed, root in needed:
+        console.print(f"dataset {datasets.dataset_name(maze, size, seed)}: checking / building")
+        datasets.ensure(maze, size, seed, root=root, quiet=True)

@@ -1,0 +1,246 @@
+"""Suites as data: a suite file (bench/suites/<name>.json) names its methods, columns (mazes or tasks), settings
+and seed table. This module loads and selects from them, and knows where a run's record lives and what state it
+is in (``classify_record``). It imports nothing heavy, so the runner and the reports both build on it.
+
+Record states (``classify_record``):
+
+============  ==========================================================  ===================================
+state         meaning                                                     the sweep
+============  ==========================================================  ===================================
+``ok``        status ok, config hash matches                              skips it
+``failed``    status failed, config hash matches                          skips it; reruns with --retry-failed
+``stale``     a finished record of a *different* resolved config          moves it aside (``*.superseded-<h>``), reruns
+``schema``    a record of another schema version                          reports it, moves it aside, reruns
+``corrupt``   unparsable / partial / not a record                         reruns (overwrites it)
+``missing``   no record                                                   runs it
+============  ==========================================================  ===================================
+"""
+from __future__ import annotations
+
+import ast
+import importlib
+import importlib.util
+import json
+import os
+import textwrap
+from pathlib import Path
+from typing import Iterable
+
+from bench.core.records import SCHEMA_VERSION, config_hash, read_record
+
+PROFILES = ("paper", "quick", "smoke")
+SUITES_DIR = Path(__file__).resolve().parent
+CLI = "python -m bench"  # bench/__main__.py -> bench.cli.main
+
+
+def current_schema() -> int:
+    return SCHEMA_VERSION
+
+
+# ------------------------------------------------------------------------------------------------------ suites
+class UsageError(ValueError):
+    """A bad command-line choice; the message names the valid ones."""
+
+
+def available_suites() -> list[str]:
+    return sorted(p.stem for p in SUITES_DIR.glob("*.json"))
+
+
+def load_suite(name: str) -> dict:
+    path = SUITES_DIR / f"{name}.json"
+    if not path.is_file():
+        raise UsageError(f"unknown suite {name!r}; valid: {', '.join(available_suites())}")
+    suite = json.loads(path.read_text())
+    suite.setdefault("name", name)
+    suite.setdefault("profiles", list(PROFILES))
+    if "tasks" in suite:  # the columns of a task suite play the role of the mazes (RunSpec.maze, record folders)
+        suite.setdefault("mazes", list(suite["tasks"]))
+        suite.setdefault("column_noun", "task")
+    suite.setdefault("column_noun", "maze")
+    for m in suite["methods"]:
+        m.setdefault("settings", [s["name"] for s in suite["settings"]])
+    return suite
+
+
+def method_protocols(suite: dict, method: dict) -> list[str]:
+    by_name = {s["name"]: s["protocol"] for s in suite["settings"]}
+    protocols = [by_name[s] for s in method["settings"]]
+    for p in suite.get("extra_protocols", []):
+        if p not in protocols:
+            protocols.append(p)
+    return protocols
+
+
+def select_methods(suite: dict, spec: str | None) -> list[dict]:
+    methods = suite["methods"]
+    if not spec:
+        return list(methods)
+    chosen = []
+    for token in [t.strip() for t in spec.split(",") if t.strip()]:
+        match = [m for m in methods if token == m.get("algo") or token.lower() == m["display"].lower()]
+        if not match:
+            valid = [m["algo"] for m in methods if m.get("algo")] + [f'"{m["display"]}"' for m in methods]
+            raise UsageError(f"unknown method {token!r} in suite {suite['name']}; valid: {', '.join(valid)}")
+        chosen.extend(m for m in match if m not in chosen)
+    return chosen
+
+
+def select_mazes(suite: dict, spec: str | None) -> list[str]:
+    if not spec:
+        return list(suite["mazes"])
+    mazes = [t.strip() for t in spec.split(",") if t.strip()]
+    for m in mazes:
+        if m not in suite["mazes"]:
+            raise UsageError(f"unknown {suite.get('column_noun', 'maze')} {m!r} in suite {suite['name']}; "
+                             f"valid: {', '.join(suite['mazes'])}")
+    return mazes
+
+
+def parse_seeds(spec: str | int | None, default: Iterable[int] = (0, 1, 2)) -> list[int]:
+    """``"0,1,2"`` (a list), ``"3"`` (three seeds: 0, 1, 2), ``"5-9"`` (a range), ``"7,"`` (the single seed 7)."""
+    if spec is None or spec == "":
+        return list(default)
+    if isinstance(spec, int):
+        return list(range(spec))
+    s = str(spec).strip()
+    try:
+        if "," in s:
+            out: list[int] = []
+            for part in (p.strip() for p in s.split(",")):
+                if not part:
+                    continue
+                if "-" in part:
+                    lo, hi = part.split("-")
+                    out.extend(range(int(lo), int(hi) + 1))
+                else:
+                    out.append(int(part))
+            seeds = out
+        elif "-" in s:
+            lo, hi = s.split("-")
+            seeds = list(range(int(lo), int(hi) + 1))
+        else:
+            seeds = list(range(int(s)))
+    except ValueError:
+        raise UsageError(f"bad --seeds {spec!r}: use a count (3), a list (0,1,2), a range (0-4) or one seed (7,)")
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise UsageError(f"bad --seeds {spec!r}: need distinct non-negative seeds")
+    return seeds
+
+
+def check_profile(suite: dict, profile: str) -> None:
+    if profile not in suite["profiles"]:
+        raise UsageError(f"unknown profile {profile!r}; valid: {', '.join(suite['profiles'])}")
+
+
+# ------------------------------------------------------------------------------------------------------ records
+def record_path(results_dir: str | os.PathLike, suite: str, algo: str, maze: str, profile: str, seed: int) -> Path:
+    return Path(results_dir) / "runs" / suite / algo / maze / f"{profile}-seed{seed}.json"
+
+
+def record_hash(rec: dict) -> str | None:
+    """The runner's hash of a record's config: stamped in ``record["runner"]["config_hash"]``, else recomputed
+    from ``record["config"]`` (a record written by ``bench train`` directly); both use bench.core.records.config_hash."""
+    stamped = (rec.get("runner") or {}).get("config_hash") if isinstance(rec.get("runner"), dict) else None
+    if stamped:
+        return stamped
+    if isinstance(rec.get("config"), dict):
+        return config_hash(rec["config"])
+    return None
+
+
+def classify_record(path: str | os.PathLike, cfg_hash: str | None, schema: int | None = None) -> tuple[str, dict | None]:
+    """``(state, record)`` with state one of ok, failed, stale, schema, corrupt, missing (module docstring)."""
+    schema = current_schema() if schema is None else schema
+    path = Path(path)
+    if not path.exists():
+        return "missing", None
+    rec = read_record(path)
+    if rec is None:
+        return "corrupt", None
+    if rec.get("schema") != schema:
+        return "schema", rec
+    if rec.get("status") not in ("ok", "failed"):
+        return "corrupt", rec
+    if rec["status"] == "ok" and not isinstance(rec.get("metrics"), dict):
+        return "corrupt", rec
+    if cfg_hash is not None and record_hash(rec) != cfg_hash:
+        return "stale", rec
+    return rec["status"], rec
+
+
+def supersede(path: Path, rec: dict | None) -> Path:
+    """Move a record that is about to be replaced aside (kept, but no longer a ``*.json`` the report reads)."""
+    tag = (record_hash(rec) or "nohash")[:10] if rec else "unknown"
+    target = path.with_name(f"{path.name}.superseded-{tag}")
+    k = 1
+    while target.exists():
+        target = path.with_name(f"{path.name}.superseded-{tag}.{k}")
+        k += 1
+    os.replace(path, target)
+    return target
+
+
+def method_module(algo: str | None, module: str | None = None) -> str | None:
+    """The module of a suite method: its ``"module"`` key when the suite gives one, else the algorithm registry's."""
+    if module or not algo:
+        return module
+    try:
+        return importlib.import_module("algos").ALGORITHMS[algo].split(":")[0]
+    except (ImportError, KeyError, AttributeError, ValueError):
+        return None
+
+
+def module_section(module_name: str | None, title: str) -> str | None:
+    """The section ``title`` of a module's docstring, read from its source (the module is not run)."""
+    try:
+        spec = importlib.util.find_spec(module_name) if module_name else None
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.origin or not os.path.exists(spec.origin):
+        return None
+    try:
+        doc = ast.get_docstring(ast.parse(Path(spec.origin).read_text()))
+    except (OSError, SyntaxError):
+        return None
+    return extract_section(doc or "", title)
+
+
+def deviations_section(algo: str | None, module: str | None = None) -> str | None:
+    """The "Deviations" section of the method module's docstring (``module``, else the registry's for ``algo``)."""
+    return module_section(method_module(algo, module), "Deviations")
+
+
+def extract_section(doc: str, title: str = "Deviations") -> str | None:
+    """The section of a docstring whose heading mentions ``title`` (case-insensitive), heading line included.
+
+    Headings recognised (at column 0): reST (a line underlined with ``=-~^``), Markdown (``# ...``), and a
+    paragraph-opening line ending in ``:`` (e.g. ``Deviations from the paper, each a config value:``). The section
+    ends at the next reST / Markdown heading or short ``Word:`` paragraph heading, or at the end of the docstring.
+    """
+    lines = doc.splitlines()
+    rules = set("=-~^")
+
+    def underlined(i: int) -> bool:
+        nxt = lines[i + 1].strip() if i + 1 < len(lines) else ""
+        return len(nxt) >= 3 and set(nxt) <= rules and not set(lines[i].strip()) <= rules
+
+    def heading(i: int, start: bool) -> bool:
+        line = lines[i]
+        text = line.strip()
+        if not text or line[0].isspace():
+            return False
+        if underlined(i) or text.startswith("#"):
+            return True
+        opens_paragraph = i == 0 or not lines[i - 1].strip()
+        after_indented = i > 0 and lines[i - 1][:1].isspace()
+        return text.endswith(":") and ((start and opens_paragraph) or
+                                       (not start and len(text) < 40 and (opens_paragraph or after_indented)))
+
+    start = next((i for i in range(len(lines)) if heading(i, True) and title.lower().rstrip("s") in lines[i].lower()), None)
+    if start is None:
+        return None
+    head = lines[start].strip().lstrip("#").strip()
+    body_start = start + (2 if underlined(start) else 1)
+    end = next((j for j in range(body_start, len(lines)) if heading(j, False)), len(lines))
+    body = textwrap.dedent("\n".join(lines[body_start:end])).strip("\n")
+    return (head + "\n\n" + body).strip() if body.strip() else head
