@@ -15,6 +15,7 @@ import pytest
 from rich.console import Console
 
 from bench.report import build as report
+from bench.report import tables
 from bench.suites import runner
 from bench.report import stats
 from bench.suites import suite as suites
@@ -169,14 +170,14 @@ def test_best_is_bold_and_follows_the_data(tmp_path):
 
 def test_seed_averages_reproduce_the_published_ones():
     suite = suites.load_suite(SUITE)
-    seed = report.load_seed_table(suite)
+    seed = tables.load_seed_table(suite)
     n = 0
     for setting, published in suite["seed_averages"].items():
         for method, value in published.items():
-            assert report.seed_average(seed, setting, suite["mazes"], method) == pytest.approx(value, abs=0.006)
+            assert tables.seed_average(seed, setting, suite["mazes"], method) == pytest.approx(value, abs=0.006)
             n += 1
     assert n == 17
-    assert report.seed_average(seed, "multi-goal", suite["mazes"], "MSG (#critic=64)") is None
+    assert tables.seed_average(seed, "multi-goal", suite["mazes"], "MSG (#critic=64)") is None
 
 
 def test_aggregates_are_stratified_bootstrap_iqm(populated):
@@ -268,6 +269,6 @@ def test_sweep_writes_the_report_at_the_end(tmp_path):
 
 def test_evaluation_se_combines_the_runs_episode_errors():
     # two runs with episode standard errors 3 and 4: the mean's evaluation se is sqrt(9 + 16) / 2
-    assert report.evaluation_se([3.0, 4.0]) == pytest.approx(2.5)
-    assert report.evaluation_se([5.0]) == pytest.approx(5.0)
-    assert np.isnan(report.evaluation_se([]))
+    assert tables.evaluation_se([3.0, 4.0]) == pytest.approx(2.5)
+    assert tables.evaluation_se([5.0]) == pytest.approx(5.0)
+    assert np.isnan(tables.evaluation_se([]))

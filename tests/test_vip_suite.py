@@ -18,6 +18,7 @@ import torch
 from rich.console import Console
 
 from bench.report import build as report
+from bench.report import tables
 from bench.suites import runner
 from bench.tasks.fetch import data as vip_data
 from bench.experiments import vip as vip_train
@@ -80,12 +81,12 @@ def test_suite_loads_and_matches_the_seed_table():
         assert m["seed_row"] == {"method": name, "pretraining": pretraining} and m["group"] == pretraining
     layout = suite["seed_table_layout"]
     assert layout["names"][vip_data.FAILURE_TASK] == "CloseDrawer"  # the task with failure demos, as in the seed
-    seed = report.load_seed_table(suite)
+    seed = tables.load_seed_table(suite)
     assert len(seed) == 28 and set(seed["maze"]) == set(suite["tasks"])
     assert set(seed["method"]) == {m["display"] for m in suite["methods"]}
-    assert report.seed_value(seed, "fixed-goal", "slide", "R3M-RWR") == (80.0, 40.0)
-    assert report.seed_value(seed, "fixed-goal", "push", "In-Domain VIP-RWR") == (0.0, 0.0)
-    assert report.seed_average(seed, "fixed-goal", suite["tasks"], "VIP-RWR") == pytest.approx(85.0)
+    assert tables.seed_value(seed, "fixed-goal", "slide", "R3M-RWR") == (80.0, 40.0)
+    assert tables.seed_value(seed, "fixed-goal", "push", "In-Domain VIP-RWR") == (0.0, 0.0)
+    assert tables.seed_average(seed, "fixed-goal", suite["tasks"], "VIP-RWR") == pytest.approx(85.0)
     # the maze suite keeps its own shape
     maze = suites.load_suite("qrl_maze2d")
     assert maze["column_noun"] == "maze" and runner.suite_backend(maze) == runner.Backend.of_module("bench.experiments.maze2d")

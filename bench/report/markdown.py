@@ -1,0 +1,180 @@
+"""The report's Markdown: header (profile, seeds, hardware, versions, compute, the regenerating commands), the
+table, IQM rows, the setting notes and each method's deviations table."""
+from __future__ import annotations
+
+import json
+import re
+import shlex
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import pandas as pd
+
+from bench.suites import suite as suites
+from bench.report.plots import plot_bars, plot_curves
+from bench.report.tables import BOOTSTRAP_REPS, aggregate_rows, build_table, module_exists, table_markdown
+
+def _versions(records: list[dict]) -> str:
+    seen = defaultdict(Counter)
+    for rec in records:
+        for k, v in (rec.get("versions") or {}).items():
+            seen[k][str(v)] += 1
+    if not seen:
+        return "unknown (the records carry no versions)"
+    parts = []
+    for k in sorted(seen):
+        vals = seen[k]
+        parts.append(f"{k} {next(iter(vals))}" if len(vals) == 1 else
+                     f"{k} {' / '.join(f'{v} ({n} runs)' for v, n in vals.most_common())}")
+    return ", ".join(parts)
+
+
+def _hardware(records: list[dict]) -> str:
+    devs = Counter(str(r.get("device", "?")) for r in records)
+    thr = Counter(str(r.get("threads", (r.get("runner") or {}).get("threads", "?"))) for r in records)
+    hosts = Counter(str((r.get("runner") or {}).get("host", "?")) for r in records)
+    fmt = lambda c: ", ".join(f"{k} ({n} runs)" for k, n in c.most_common())  # noqa: E731
+    return f"device: {fmt(devs)}; threads per run: {fmt(thr)}; hosts: {fmt(hosts)}"
+
+
+def _hours(seconds: float) -> str:
+    return f"{seconds:.0f} s ({seconds / 3600:.2f} h)"
+
+
+def markdown(suite: dict, profile: str, records: list[dict], problems: dict, seed: pd.DataFrame | None,
+             results_dir: Path, other_profiles: list[str], reps: int = BOOTSTRAP_REPS) -> str:
+    fig_dir = results_dir / "figures" / suite["name"]
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    ok = [r for r in records if r.get("status") == "ok"]
+    failed = [r for r in records if r.get("status") == "failed"]
+    table = build_table(suite, records, seed)
+    agg = aggregate_rows(suite, records, reps=reps)
+    seeds = sorted({r.get("seed") for r in ok})
+    compute = sum(float(r.get("wall_time_s") or 0.0) for r in records)
+    report_cmd = " ".join([suites.CLI, "report", "--suite", shlex.quote(suite["name"]), "--results-dir",
+                           shlex.quote(str(results_dir)), "--profile", profile])
+    sweep_cmds = Counter((r.get("runner") or {}).get("command") or "" for r in records)
+    noun = suite["column_noun"]
+    overrides = Counter(json.dumps((r.get("runner") or {}).get("overrides") or []) for r in records)
+    L = [f"# {suite.get('title', suite['name'])}", ""]
+    if profile == "smoke":
+        L += ["> **smoke profile**: tiny budgets that only check the plumbing; these numbers say nothing about the "
+              "methods.", ""]
+    L += [f"- **suite**: `{suite['name']}` — {suite.get('source', '')}",
+          f"- **profile**: `{profile}`" + (f" (other profiles on disk: {', '.join(other_profiles)})" if other_profiles else ""),
+          f"- **seeds**: {', '.join(map(str, seeds)) or 'none'}; runs: {len(ok)} ok, {len(failed)} failed",
+          f"- **metric**: {suite.get('metric_label', suite.get('metric'))} (`{suite.get('metric')}` of each protocol)",
+          f"- **hardware**: {_hardware(records) if records else 'no runs'}",
+          f"- **versions**: {_versions(records)}",
+          f"- **total compute**: {_hours(compute)} (sum of the runs' wall_time_s, failed runs included)",
+          f"- **overrides** (`--set`): " + "; ".join(f"`{o}` ({n} runs)" for o, n in overrides.most_common()),
+          f"- **regenerate this report**: `{report_cmd}`"]
+    cmds = [c for c in sweep_cmds if c]
+    if cmds:
+        L.append("- **regenerate the runs**: " + "; ".join(f"`{c}`" for c in cmds))
+    L.append(f"- generated {time.strftime('%Y-%m-%d %H:%M:%S %Z')} from result records only")
+    L += ["", f"## Results ({suite.get('metric_label', '')})", "",
+          "Each cell: ours `mean ± std (n seeds; eval se)` (sample std over seeds; *eval se*: the standard error of the mean from the evaluation episodes alone) · the seed document's published value. "
+          f"Best of ours per column in **bold**. *Average* = mean over {noun}s of the per-{noun} means, as in the "
+          f"seed (bold only when all {noun}s ran). `—`: the method is not evaluated in that setting; *not implemented*: no "
+          "module in this suite; *no runs*: implemented but no finished record.", "",
+          table_markdown(suite, table), ""]
+    L += [f"## Aggregates: IQM and mean over {noun}s × seeds", "",
+          f"Stratified bootstrap over runs within each {noun} ({reps} replicates, percentile 95 % CIs; our own numpy "
+          "implementation in bench/stats.py, rliable's definitions).", ""]
+    if agg:
+        L += [f"| Method | Setting | IQM [95% CI] | Mean [95% CI] | runs | {noun}s |", "|---|---|---|---|---|---|"]
+        for a in agg:
+            L.append(f"| {a['method']} | {a['setting']} | {a['iqm'].fmt(2)} | {a['mean'].fmt(2)} | "
+                     f"{a['iqm'].n_runs} | {', '.join(a['mazes'])} |")
+    else:
+        L.append("No finished runs.")
+    L.append("")
+    bars = plot_bars(suite, agg, seed, fig_dir, profile)
+    curves = plot_curves(suite, records, fig_dir, profile)
+    if bars or curves:
+        L += ["## Plots", ""]
+        if bars:
+            L += [f"![IQM per method with 95% CIs]({bars.relative_to(results_dir).as_posix()})", ""]
+        for maze, path in curves:
+            L += [f"![learning curves, {maze}]({path.relative_to(results_dir).as_posix()})", ""]
+    not_impl = [(n, r) for n, r in table["rows"].items() if r["status"] == "not implemented"]
+    no_runs = [n for n, r in table["rows"].items() if r["status"] == "no runs"]
+    if not_impl or no_runs:
+        L += ["## Methods without results", ""]
+        L += [f"- {n}: not implemented" for n, _ in not_impl]
+        L += [f"- {n}: implemented, no finished runs at profile `{profile}`" for n in no_runs]
+        L.append("")
+    if failed:
+        L += ["## Failed runs", "", f"Rerun them with `--retry-failed`.", ""]
+        for r in failed:
+            reason = ((r.get("failure") or {}).get("reason") or "").strip().splitlines()
+            step = (r.get("failure") or {}).get("step")
+            L.append(f"- `{r['_path']}` (step {step}): {reason[0] if reason else 'no reason given'}")
+        L.append("")
+    if problems["corrupt"] or problems["schema"] or problems["side"]:
+        L += ["## Records not used", ""]
+        L += [f"- `{p}`: unreadable or partial" for p in problems["corrupt"]]
+        L += [f"- `{p}`: a failed attempt written beside an existing record" for p in problems["side"]]
+        L += [f"- `{p}`: schema {s!r}, current is {suites.current_schema()}" for p, s in problems["schema"]]
+        L.append("")
+    L += setting_markdown(suite)
+    L += deviations_markdown(suite, records)
+    return "\n".join(L) + "\n"
+
+
+def setting_markdown(suite: dict) -> list[str]:
+    """The suite's "Differences from the paper" section (``setting_notes``: the module whose docstring holds it)."""
+    if not suite.get("setting_notes"):
+        return []
+    text = suites.module_section(suite["setting_notes"], "Differences from the paper")
+    if not text:
+        return ["## What differs from the paper's setting", "",
+                f"No \"Differences from the paper\" section in `{suite['setting_notes']}`'s docstring.", ""]
+    body = text.partition("\n\n")[2]  # without its heading line
+    return ["## What differs from the paper's setting", "",
+            f"*quoted from the docstring of `{suite['setting_notes']}`*", "", body.strip(), ""]
+
+
+def deviations_markdown(suite: dict, records: list[dict]) -> list[str]:
+    L = ["## Deviations (quoted from each implemented method's module docstring)", ""]
+    any_section, shown = False, {}
+    for method in suite["methods"]:
+        algo = method.get("algo")
+        recs = [r for r in records if r.get("algo") == algo]
+        if not algo or not (recs or module_exists(algo, method.get("module"))):
+            continue
+        texts = Counter((r.get("runner") or {}).get("deviations") for r in recs if (r.get("runner") or {}).get("deviations"))
+        source = "as recorded with the runs"
+        if texts:
+            text = texts.most_common(1)[0][0]
+            if len(texts) > 1:
+                source += f" ({len(texts)} different versions among the runs; the most common shown)"
+        else:
+            text = suites.deviations_section(algo, method.get("module"))
+            source = "from the module's current source (not recorded with the runs)"
+        L.append(f"### {method['display']} (`{algo}`)")
+        L.append("")
+        if text and text in shown:  # methods of one module (the VIP table's five VIP-encoder rows): quote it once
+            any_section = True
+            L += [f"Same section as {shown[text]} above ({source}).", ""]
+            continue
+        if text:
+            shown[text] = method["display"]
+            any_section = True
+            L += [f"*{source}*", ""]
+            if re.search(r"^=+( +=+)+\s*$", text, flags=re.M):  # a reST table: keep its layout verbatim
+                L += ["```text", text, "```"]
+            else:
+                L += ["> " + line if line.strip() else ">" for line in text.splitlines()]
+        else:
+            L.append("No \"Deviations\" section in the module docstring.")
+        L.append("")
+    if not any_section and len(L) == 2:
+        L.append("No implemented methods.")
+        L.append("")
+    return L
+
+
+# ------------------------------------------------------------------------------------------------------ generate
