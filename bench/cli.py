@@ -40,6 +40,18 @@ def _cmd_train(args) -> int:
     return 0 if record["status"] == "ok" else 1
 
 
+def _cmd_eval(args) -> int:
+    from bench.experiments import maze2d
+    from bench.core.records import read_record
+
+    metrics = maze2d.rescore(args.record, args.protocol, args.episodes, args.eval_seed)
+    summary = {p: {k: v for k, v in m.items() if not isinstance(v, list)} for p, m in metrics.items()}
+    recorded = (read_record(args.record) or {}).get("metrics", {})
+    same = {p: recorded.get(p) == m for p, m in metrics.items()}
+    print(json.dumps({"record": args.record, "metrics": summary, "equals_record": same}, indent=1))
+    return 0
+
+
 def _cmd_list(args) -> int:
     import algos
     from bench.tasks.maze2d.evaluate import PROTOCOLS
@@ -82,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", help="record path (default results/scratch/...)")
     train.add_argument("--quiet", action="store_true")
     train.set_defaults(func=_cmd_train)
+
+    rescore = sub.add_parser("eval", help="re-score a finished run's kept policy (no retraining)")
+    rescore.add_argument("--record", required=True, help="the run's record (results/runs/<suite>/<algo>/<maze>/...)")
+    rescore.add_argument("--protocol", action="append", help="protocol (repeatable; default: the record's)")
+    rescore.add_argument("--episodes", type=int, help="episodes per protocol (default: the record's)")
+    rescore.add_argument("--eval-seed", type=int, help="first evaluation seed (default: the record's)")
+    rescore.set_defaults(func=_cmd_eval)
 
     listing = sub.add_parser("list", help="list algorithms, mazes, protocols, profiles")
     listing.set_defaults(func=_cmd_list)

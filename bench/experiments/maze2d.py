@@ -8,6 +8,7 @@ A NaN/inf loss marks the run failed with its step; nothing already written is ov
 """
 from __future__ import annotations
 
+import copy
 import shutil
 import sys
 import time
@@ -17,9 +18,9 @@ from typing import Iterable
 import torch
 
 import algos
-from bench.core import loop
+from bench.core import artifacts, loop
 from bench.core.config import apply_override, check_profile, deep_merge
-from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, write_record
+from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, read_record, write_record
 from bench.tasks.maze2d import datasets, evaluate
 from bench.tasks.maze2d.datasets import PROFILE_SIZES
 from bench.tasks.maze2d.mazes import MAZES, get_maze
@@ -138,7 +139,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     del data
 
     checkpoint = loop.Checkpoint(work_dir / "checkpoint.pt", int(train.get("checkpoint_every", 0)), cfg_hash,
-                            generators=[sampler.generator])
+                                 generators=[sampler.generator])
     if not checkpoint.path.exists() and (work_dir / "logs").exists():
         shutil.rmtree(work_dir / "logs")  # a fresh run: logs of an earlier (other-config) run must not be appended to
     label = f"{cfg['algo']}-{cfg['maze']}-{cfg['profile']}-seed{cfg['seed']}"
@@ -171,10 +172,76 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
         record["train_steps_done"] = error.step
     # On Ctrl-C nothing new is saved: an interrupt can land mid-update; the last periodic checkpoint is consistent.
     record["wall_time_s"] = time.perf_counter() - started
+    if record["status"] == "ok":  # the weights first: the record that names their checksum is the manifest
+        record["weights"] = save_weights(agent, cfg, (obs_dim, obs_dim, act_dim), record_path)
     write_record(record_path, record)
     if record["status"] == "ok":
         checkpoint.remove()
     return record
+
+
+# ------------------------------------------------------------------------------------------------ kept weights
+def weights_path(record_path: str | Path) -> Path:
+    """Where a run's final weights live: beside its record (git-ignored; regenerable)."""
+    record_path = Path(record_path)
+    return record_path.with_name(record_path.stem + ".weights.pt")
+
+
+def save_weights(agent, cfg: dict, dims: tuple[int, int, int], record_path: str | Path) -> dict:
+    """The final weights of every network of the run (policy, critics, dynamics: the loss module's state) as a
+    verified artefact; returns the record's ``"weights"`` entry (file name, sha256)."""
+    path = weights_path(record_path)
+    state = {"loss_module": agent.loss_module.state_dict(), "dims": list(dims), "algo": cfg["algo"],
+             "config_hash": config_hash(cfg)}
+    return {"file": path.name, "sha256": artifacts.save_torch(path, state), "dims": list(dims)}
+
+
+def _rerun_command(record: dict, record_path: Path) -> str:
+    command = (record.get("runner") or {}).get("command")
+    if command:
+        return f"{command} --retry-failed  (after moving {record_path.name} aside)"
+    return (f"python -m bench train --algo {record['algo']} --maze {record['maze']} --profile {record['profile']} "
+            f"--seed {record['seed']} --out {record_path}")
+
+
+def load_agent(record_path: str | Path, device: str | torch.device = "cpu"):
+    """``(agent, record)``: the agent of a finished run rebuilt from its record's config and its kept weights,
+    refused (ArtifactError naming the run that produces them) when missing, damaged or of another config."""
+    record_path = Path(record_path)
+    record = read_record(record_path)
+    if record is None or record.get("status") != "ok":
+        raise artifacts.ArtifactError(f"{record_path} is not a finished run's record")
+    run_name = f"{record['algo']}/{record['maze']}/{record['profile']}-seed{record['seed']}"
+    kept = record.get("weights")
+    if not kept:
+        raise artifacts.ArtifactError(f"run {run_name} kept no weights (its record predates kept weights); "
+                                      f"produce them with: {_rerun_command(record, record_path)}")
+    state = artifacts.load_torch(record_path.with_name(kept["file"]), kept["sha256"], f"weights of run {run_name}",
+                                 _rerun_command(record, record_path))
+    if state["config_hash"] != config_hash(record["config"]):
+        raise artifacts.ArtifactError(f"weights of run {run_name} were trained with another config "
+                                      f"({state['config_hash'][:12]}…, record {config_hash(record['config'])[:12]}…); "
+                                      f"produce them with: {_rerun_command(record, record_path)}")
+    module, _ = algos.get(record["config"]["algo"])
+    agent = module.make_agent(record["config"], *state["dims"], torch.device(device))
+    agent.loss_module.load_state_dict(state["loss_module"])
+    return agent, record
+
+
+def rescore(record_path: str | Path, protocols: list[str] | None = None, episodes: int | None = None,
+            seed: int | None = None, device: str = "cpu") -> dict:
+    """Re-evaluate a finished run's kept policy without retraining (``bench eval``): by default the record's own
+    protocols, episode count and evaluation seed, which reproduces its metrics exactly."""
+    agent, record = load_agent(record_path, device)
+    cfg = copy.deepcopy(record["config"])
+    torch.set_num_threads(int(cfg["threads"]))
+    for protocol in protocols or []:
+        evaluate.check_protocol(protocol)
+    cfg["eval"]["protocols"] = list(protocols or cfg["eval"]["protocols"])
+    cfg["eval"]["seed"] = int(cfg["eval"]["seed"] if seed is None else seed)
+    name = record["dataset"]["name"]
+    local_ref = datasets.read_manifest(name, cfg["dataset"]["root"])["reference_scores"]["local"]
+    return evaluate_all(agent, cfg, int(episodes or cfg["eval"]["episodes"]), local_ref, torch.device(device))
 
 
 # ------------------------------------------------------------------------------------------------ backend

@@ -1,0 +1,71 @@
+"""Trained weights are kept as a verified artefact beside the record; `bench eval` re-scores them exactly."""
+import json
+
+import pytest
+import torch
+
+from bench.core.artifacts import ArtifactError
+from bench.experiments import maze2d
+
+OVERRIDES = ["train.steps=150", "eval.episodes=6", "train.eval_every=0"]
+
+
+@pytest.fixture(scope="module")
+def finished_run(umaze_name, tmp_path_factory):
+    path = tmp_path_factory.mktemp("kept") / "gcbc.json"
+    record = maze2d.run(maze2d.resolve("gcbc", "umaze", "smoke", 0, OVERRIDES), path, quiet=True)
+    assert record["status"] == "ok"
+    return path, record
+
+
+def test_a_finished_run_keeps_its_weights_with_their_checksum(finished_run):
+    path, record = finished_run
+    kept = record["weights"]
+    assert (path.parent / kept["file"]).is_file() and len(kept["sha256"]) == 64
+    assert json.loads(path.read_text())["weights"] == kept
+    assert not (path.parent / f"{path.stem}.work" / "checkpoint.pt").exists()
+
+
+def test_eval_of_a_kept_run_reproduces_the_record_exactly(finished_run):
+    path, record = finished_run
+    assert maze2d.rescore(path) == record["metrics"]
+    other = maze2d.rescore(path, protocols=["multi_goal"], episodes=3, seed=7)
+    assert list(other) == ["multi_goal"] and other["multi_goal"]["episodes"] == 3
+
+
+def test_cli_eval_says_the_record_is_reproduced(finished_run, capsys):
+    from bench.cli import main
+
+    path, _ = finished_run
+    assert main(["eval", "--record", str(path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["equals_record"] and all(out["equals_record"].values())
+
+
+def test_tampered_or_mismatched_weights_are_refused_naming_the_run(finished_run, tmp_path):
+    path, record = finished_run
+    copy = tmp_path / path.name
+    copy.write_text(path.read_text())
+    weights = (path.parent / record["weights"]["file"]).read_bytes()
+    (tmp_path / record["weights"]["file"]).write_bytes(weights[:-10] + b"0123456789")
+    with pytest.raises(ArtifactError, match=r"weights of run gcbc/umaze/smoke-seed0 .*does not match.*python -m bench"):
+        maze2d.load_agent(copy)
+    (tmp_path / record["weights"]["file"]).write_bytes(weights)
+    maze2d.load_agent(copy)  # intact again: accepted
+    changed = json.loads(copy.read_text())
+    changed["config"]["train"]["steps"] = 151  # a record of another config than the weights
+    copy.write_text(json.dumps(changed))
+    with pytest.raises(ArtifactError, match="trained with another config"):
+        maze2d.load_agent(copy)
+    changed.pop("weights")
+    copy.write_text(json.dumps(changed))
+    with pytest.raises(ArtifactError, match="kept no weights"):
+        maze2d.load_agent(copy)
+
+
+def test_loaded_agent_has_the_trained_parameters(finished_run):
+    path, record = finished_run
+    agent, _ = maze2d.load_agent(path)
+    state = torch.load(path.parent / record["weights"]["file"], weights_only=False)["loss_module"]
+    for key, value in agent.loss_module.state_dict().items():
+        assert torch.equal(value, state[key]), key
