@@ -15,9 +15,12 @@ def _cmd_build(args) -> int:
     for maze in mazes:
         size = datasets.parse_size(args.size) if args.size else datasets.PROFILE_SIZES[check_profile(args.profile)][maze]
         name = datasets.dataset_name(maze, size, args.seed)
-        if not args.force and datasets._hdf5_path(name, args.root).exists():
-            print(f"{name}: already built (use --force to rebuild)")
-            continue
+        if not args.force:  # built = manifest and file there and the file matches it; anything else is rebuilt
+            reason = datasets.needs_build(name, args.root, check_file=True)
+            if reason is None:
+                print(f"{name}: already built (use --force to rebuild)")
+                continue
+            print(f"{name} {reason}: building it")
         manifest = datasets.build(maze, size, args.seed, root=args.root, force=True,
                                   reference_episodes=args.reference_episodes)
         print(f"{name}: {manifest['episodes']} episodes, {manifest['generation_steps_per_s']:.0f} steps/s, "
@@ -52,6 +55,13 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _cmd_rollouts(args) -> int:
+    from bench.experiments import maze2d
+
+    print(maze2d.draw_rollouts(args.record, args.out, args.episodes))
+    return 0
+
+
 def _cmd_list(args) -> int:
     import algos
     from bench.tasks.maze2d.evaluate import PROTOCOLS
@@ -62,6 +72,20 @@ def _cmd_list(args) -> int:
     print("protocols:", ", ".join(PROTOCOLS))
     print("profiles: paper, quick, smoke")
     return 0
+
+
+def _cmd_migrate(args) -> int:
+    from bench.core.migrate import migrate_results
+    from bench.core.records import SCHEMA_VERSION
+
+    out = migrate_results(args.results_dir)
+    for folder, n in sorted(out["migrated"].items()):
+        print(f"{folder}: {n} record(s) migrated to schema {SCHEMA_VERSION}")
+    print(f"{sum(out['migrated'].values())} migrated, {out['current']} already at schema {SCHEMA_VERSION}, "
+          f"{len(out['skipped'])} other JSON file(s) left alone, {len(out['errors'])} error(s)")
+    for path, message in out["errors"]:
+        print(f"  {path}: {message}", file=sys.stderr)
+    return 1 if out["errors"] else 0
 
 
 def _cmd_perf(args) -> int:
@@ -102,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
     rescore.add_argument("--eval-seed", type=int, help="first evaluation seed (default: the record's)")
     rescore.set_defaults(func=_cmd_eval)
 
+    rollouts = sub.add_parser("rollouts", help="draw a finished run's evaluation episodes over the maze (PNG)")
+    rollouts.add_argument("--record", required=True, help="the run's record")
+    rollouts.add_argument("--episodes", type=int, default=4, help="episodes per protocol (default 4)")
+    rollouts.add_argument("--out", help="PNG path (default: beside the record, <stem>.rollouts.png)")
+    rollouts.set_defaults(func=_cmd_rollouts)
+
     listing = sub.add_parser("list", help="list algorithms, mazes, protocols, profiles")
     listing.set_defaults(func=_cmd_list)
 
@@ -122,6 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     except ImportError:
         pass
 
+    migrate = sub.add_parser("migrate", help="rewrite result records of older schemas to the current one, in place")
+    migrate.add_argument("--results-dir", default="results", help="searched recursively for records (default results)")
+    migrate.set_defaults(func=_cmd_migrate)
+
     perf = sub.add_parser("perf", help="throughput benchmarks, written to results/perf.md")
     perf.add_argument("--only", action="append", help="benchmark group(s) to run")
     perf.add_argument("--full", action="store_true", help="include paper-scale configs (slow on CPU)")
@@ -141,9 +175,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {message}", file=sys.stderr)
         return 2
     except Exception as error:
-        from bench.tasks.maze2d.datasets import DatasetError
+        from bench.core.artifacts import ArtifactError
 
-        if isinstance(error, DatasetError):
+        if isinstance(error, ArtifactError):  # a missing, incomplete or damaged data set, demo set or weights file
             print(f"error: {error}", file=sys.stderr)
             return 2
         raise

@@ -69,3 +69,25 @@ def test_loaded_agent_has_the_trained_parameters(finished_run):
     state = torch.load(path.parent / record["weights"]["file"], weights_only=False)["loss_module"]
     for key, value in agent.loss_module.state_dict().items():
         assert torch.equal(value, state[key]), key
+
+
+def test_a_finished_run_draws_its_episodes_and_bench_rollouts_redraws_them(finished_run, tmp_path):
+    from bench.cli import main
+
+    path, record = finished_run
+    picture = path.parent / record["pictures"]["rollouts"]
+    assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = tmp_path / "again.png"
+    assert main(["rollouts", "--record", str(path), "--episodes", "2", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5_000
+
+
+def test_paths_are_the_first_episodes_of_the_evaluation(finished_run):
+    from bench.tasks.maze2d import evaluate
+
+    path, record = finished_run
+    agent, _ = maze2d.load_agent(path)
+    cfg = record["config"]
+    drawn = evaluate.paths(agent.policy, "umaze", "single_goal", 3, seed=cfg["eval"]["seed"])
+    assert drawn["paths"].shape == (3, 301, 2) and drawn["goals"].shape == (3, 2)
+    assert drawn["returns"].tolist() == record["metrics"]["single_goal"]["episode_returns"][:3]

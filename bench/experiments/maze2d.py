@@ -21,7 +21,7 @@ import algos
 from bench.core import artifacts, loop
 from bench.core.config import apply_override, check_profile, deep_merge
 from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, read_record, write_record
-from bench.tasks.maze2d import datasets, evaluate
+from bench.tasks.maze2d import datasets, evaluate, pictures
 from bench.tasks.maze2d.datasets import PROFILE_SIZES
 from bench.tasks.maze2d.mazes import MAZES, get_maze
 from bench.tasks.maze2d.replay import GoalConditionedSampler
@@ -174,6 +174,8 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     record["wall_time_s"] = time.perf_counter() - started
     if record["status"] == "ok":  # the weights first: the record that names their checksum is the manifest
         record["weights"] = save_weights(agent, cfg, (obs_dim, obs_dim, act_dim), record_path)
+        picture = rollouts_picture(agent, cfg, record_path.with_name(record_path.stem + ".rollouts.png"))
+        record["pictures"] = {"rollouts": picture.name}
     write_record(record_path, record)
     if record["status"] == "ok":
         checkpoint.remove()
@@ -194,6 +196,30 @@ def save_weights(agent, cfg: dict, dims: tuple[int, int, int], record_path: str 
     state = {"loss_module": agent.loss_module.state_dict(), "dims": list(dims), "algo": cfg["algo"],
              "config_hash": config_hash(cfg)}
     return {"file": path.name, "sha256": artifacts.save_torch(path, state), "dims": list(dims)}
+
+
+PICTURE_EPISODES = 4  # episodes drawn per protocol
+
+
+def rollouts_picture(agent, cfg: dict, out: str | Path, episodes: int = PICTURE_EPISODES) -> Path:
+    """The first ``episodes`` evaluation episodes of every protocol of ``cfg`` (the same tasks and seeds as the
+    record's), drawn over the maze as one PNG."""
+    agent.policy.eval()
+    panels = [(protocol.replace("_", "-"), evaluate.paths(agent.policy, cfg["maze"], protocol, episodes,
+                                                          seed=cfg["eval"]["seed"], device=cfg["device"]))
+              for protocol in cfg["eval"]["protocols"]]
+    agent.policy.train()
+    title = f"{cfg['algo']} on {cfg['maze']} ({cfg['profile']}, seed {cfg['seed']})"
+    return pictures.draw_paths(cfg["maze"], panels, out, title=title)
+
+
+def draw_rollouts(record_path: str | Path, out: str | Path | None = None,
+                  episodes: int = PICTURE_EPISODES) -> Path:
+    """``bench rollouts``: the picture of a finished run's kept policy (default: beside its record)."""
+    record_path = Path(record_path)
+    agent, record = load_agent(record_path)
+    out = Path(out) if out else record_path.with_name(record_path.stem + ".rollouts.png")
+    return rollouts_picture(agent, record["config"], out, episodes)
 
 
 def _rerun_command(record: dict, record_path: Path) -> str:

@@ -88,9 +88,11 @@ def _tasks(maze_name: str, protocol: str, episodes: int, seed: int) -> list[Task
     return [Task(goal, reset_cell=start) for start, goal in maze.ogbench_tasks for _ in range(per_task)]
 
 
-def run_episodes(policy, maze: str, tasks: list[Task], seed: int, device="cpu") -> dict[str, np.ndarray]:
-    """Roll ``policy`` on every task (batched, ``MAX_BATCH`` at a time); per-episode returns and successes."""
-    returns, successes = [], []
+def run_episodes(policy, maze: str, tasks: list[Task], seed: int, device="cpu",
+                 keep_paths: bool = False) -> dict[str, np.ndarray]:
+    """Roll ``policy`` on every task (batched, ``MAX_BATCH`` at a time); per-episode returns and successes, and with
+    ``keep_paths`` each episode's xy path ``[E, T + 1, 2]`` and goal xy ``[E, 2]`` (for pictures)."""
+    out: dict[str, list] = {"returns": [], "successes": [], "paths": [], "goals": []}
     for start in range(0, len(tasks), MAX_BATCH):
         chunk = tasks[start:start + MAX_BATCH]
         env = PointMazeBatchEnv(maze, len(chunk), seed=seed + start, device=device)
@@ -98,10 +100,26 @@ def run_episodes(policy, maze: str, tasks: list[Task], seed: int, device="cpu") 
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(env.horizon, policy=policy, break_when_any_done=False)
         reward = rollout.get(("next", "reward")).squeeze(-1)
-        returns.append(reward.sum(-1).cpu().numpy())
-        successes.append((reward > 0).any(-1).cpu().numpy())
+        out["returns"].append(reward.sum(-1).cpu().numpy())
+        out["successes"].append((reward > 0).any(-1).cpu().numpy())
+        if keep_paths:
+            xy = torch.cat([rollout.get("observation")[:, :1, :2], rollout.get(("next", "observation"))[..., :2]], 1)
+            out["paths"].append(xy.cpu().numpy())
+            out["goals"].append(rollout.get("goal")[:, 0, :2].cpu().numpy())
         env.close()
-    return {"returns": np.concatenate(returns), "successes": np.concatenate(successes)}
+    return {k: np.concatenate(v) for k, v in out.items() if v}
+
+
+def paths(policy, maze: str, protocol: str, episodes: int, seed: int = 0, device="cpu") -> dict[str, np.ndarray]:
+    """The first ``episodes`` episodes of :func:`evaluate`'s protocol (the same tasks and seeds), with their paths."""
+    check_protocol(protocol)
+    if episodes > MAX_BATCH:
+        raise ValueError(f"paths: episodes={episodes} must be at most {MAX_BATCH} (one batch)")
+    tasks = _tasks(maze, protocol, max(episodes, 1) if protocol != "ogbench_tasks" else 5 * episodes, seed)
+    if protocol == "ogbench_tasks":  # one episode of each of the first tasks
+        per_task = len(tasks) // len(get_maze(maze).ogbench_tasks)
+        tasks = tasks[::per_task][:episodes]
+    return run_episodes(policy, maze, tasks[:episodes], seed=seed, device=device, keep_paths=True)
 
 
 def normalize(returns: np.ndarray, ref_min: float, ref_max: float) -> np.ndarray:
