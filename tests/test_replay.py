@@ -106,3 +106,49 @@ def test_batch_fields_come_from_the_right_rows(umaze_data):
 def test_bad_goal_specs(spec, match):
     with pytest.raises(ValueError, match=match):
         GoalConditionedSampler(_indexed_data([5]), {"goal": spec}, 4)
+
+
+@pytest.mark.parametrize("gamma,remaining_states,include_current", [(0.9, 5, False), (0.99, 300, False),
+                                                                      (0.99, 40, False), (0.9, 6, True)])
+def test_truncated_future_offsets_follow_the_renormalised_law(gamma, remaining_states, include_current):
+    """``truncate``: P(k) = γ^(k−k0) (1 − γ) / (1 − γ^m) on k0..R, a χ² test at a fixed seed, short and long rests."""
+    length = remaining_states + 20
+    data = _indexed_data([length])
+    spec = {"kind": "future", "gamma": gamma, "truncate": True, "include_current": include_current}
+    sampler = GoalConditionedSampler(data, {"goal": spec}, 1, seed=3)
+    index = torch.full((60_000,), length - remaining_states, dtype=torch.long)  # R states ahead, the last included
+    k = sampler.sample_at(index)["goal_offset"].numpy()
+    first = 0 if include_current else 1
+    support = np.arange(first, remaining_states + 1)
+    assert k.min() >= first and k.max() <= remaining_states
+    law = gamma ** (support - first)
+    law /= law.sum()
+    counts = np.bincount(k - first, minlength=len(support))
+    expected = law * len(k)
+    keep = expected >= 5  # pool the sparse tail into one cell
+    observed = np.append(counts[keep], counts[~keep].sum())
+    wanted = np.append(expected[keep], expected[~keep].sum())
+    if wanted[-1] == 0:
+        observed, wanted = observed[:-1], wanted[:-1]
+    chi2 = ((observed - wanted) ** 2 / wanted).sum()
+    assert chi2 < stats.chi2.ppf(0.999, df=len(wanted) - 1), chi2
+    # the last state gets its own share only, not the geometric tail the clipped kind piles onto it
+    assert abs((k == remaining_states).mean() - law[-1]) < 0.01
+
+
+def test_truncated_kind_puts_far_less_mass_on_the_last_state_than_clipping():
+    data = _indexed_data([60])
+    clipped = GoalConditionedSampler(data, {"g": {"kind": "future", "gamma": 0.99}}, 1, seed=0)
+    truncated = GoalConditionedSampler(data, {"g": {"kind": "future", "gamma": 0.99, "truncate": True}}, 1, seed=0)
+    index = torch.full((20_000,), 10, dtype=torch.long)  # 50 states ahead
+    at_last = [(s.sample_at(index)["g_offset"] == 50).float().mean().item() for s in (clipped, truncated)]
+    assert at_last[0] == pytest.approx(0.99 ** 49, abs=0.02)  # the clipped tail: P(k ≥ 50) ≈ 0.61
+    assert at_last[1] == pytest.approx(0.99 ** 49 * 0.01 / (1 - 0.99 ** 50), abs=0.005)  # ≈ 0.0155
+
+
+def test_truncate_is_checked():
+    data = _indexed_data([10])
+    with pytest.raises(ValueError, match="truncate must be true or false"):
+        GoalConditionedSampler(data, {"g": {"kind": "future", "truncate": "yes"}}, 1)
+    with pytest.raises(ValueError, match="only a 'future' goal has it"):
+        GoalConditionedSampler(data, {"g": {"kind": "random", "truncate": True}}, 1)

@@ -2,7 +2,10 @@
 
 Goal kinds (docs/interfaces.md), for a transition i at step t of an episode whose last transition is e:
 - ``future``: state t+k of the same episode with k = 1 + Δ, P(Δ) ∝ γ^Δ (a geometric draw), clipped to the episode's
-  last state (QRL/CRL/OGBench); state t+k is ``next_observation[i + k − 1]``. ``include_current`` allows k = 0.
+  last state (OGBench's ``GCDataset``: ``np.minimum(idx + offset, final)``); state t+k is ``next_observation[i + k −
+  1]``. ``include_current`` allows k = 0. With ``truncate: true`` the geometric law is instead restricted to the
+  rest of the episode and renormalised, P(k) ∝ γ^(k−1) for k = 1..R (R = e − i + 1 states ahead), so the last state
+  gets only its own share of the mass (the QRL and Contrastive RL authors' samplers).
 - ``future_uniform``: k uniform in 1..(e − i + 1).
 - ``random``: a uniformly random dataset state.
 - ``mixture``: per sample, current / future / random with probabilities (p_current, p_future, p_random) (OGBench).
@@ -36,6 +39,9 @@ def check_goal_spec(name: str, spec: dict) -> dict:
         raise ValueError(f"goal {name!r}: unknown kind {kind!r}; valid: {', '.join(GOAL_KINDS)}")
     if kind in ("future", "mixture") and not 0.0 <= float(spec.get("gamma", 0.99)) < 1.0:
         raise ValueError(f"goal {name!r}: gamma must be in [0, 1), got {spec['gamma']}")
+    if "truncate" in spec and (kind != "future" or not isinstance(spec["truncate"], bool)):
+        raise ValueError(f"goal {name!r}: truncate must be true or false and only a 'future' goal has it, got "
+                         f"{spec['truncate']!r} on kind {kind!r}")
     if kind == "mixture":
         probs = [float(spec.get(k, 0.0)) for k in ("p_current", "p_future", "p_random")]
         if min(probs) < 0 or not math.isclose(sum(probs), 1.0, abs_tol=1e-6):
@@ -74,16 +80,23 @@ class GoalConditionedSampler:
     def _uniform(self, n: int) -> torch.Tensor:
         return torch.rand(n, generator=self.generator, device=self.device)
 
-    def _future_offset(self, index, episode_end, gamma: float, include_current: bool) -> torch.Tensor:
-        """k ≥ 1 (≥ 0 with include_current), P(k) ∝ γ^k, clipped so that state t+k stays in the episode."""
+    def _future_offset(self, index, episode_end, gamma: float, include_current: bool,
+                       truncate: bool = False) -> torch.Tensor:
+        """k ≥ 1 (≥ 0 with include_current), P(k) ∝ γ^k, so that state t+k stays in the episode: clipped to its
+        last state, or with ``truncate`` drawn from the law restricted to the episode's rest (inverse CDF of the
+        truncated geometric)."""
+        first = 0 if include_current else 1
+        last = episode_end - index + 1  # the episode's last state is t + last
         if gamma == 0.0:
-            k = torch.zeros_like(index)
-        else:
-            u = self._uniform(index.shape[0]).clamp_min(torch.finfo(torch.float32).tiny)
-            k = torch.floor(torch.log(u) / math.log(gamma)).long()
-        if not include_current:
-            k = k + 1
-        return torch.minimum(k, episode_end - index + 1)
+            return torch.full_like(index, first)
+        u = self._uniform(index.shape[0]).clamp_min(torch.finfo(torch.float32).tiny)
+        if truncate:  # Δ ∈ {0..m−1} with P(Δ) ∝ γ^Δ: Δ = ⌊log(1 − u(1 − γ^m)) / log γ⌋
+            m = (last - first + 1).double()
+            mass = -torch.expm1(m * math.log(gamma))  # 1 − γ^m
+            delta = torch.floor(torch.log1p(-u.double() * mass) / math.log(gamma)).long()
+            return first + torch.minimum(delta, (m - 1).long())
+        k = torch.floor(torch.log(u) / math.log(gamma)).long() + first
+        return torch.minimum(k, last)
 
     def _goal_from_offset(self, index, k: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         future = self._next_obs[(index + k - 1).clamp_min(0)]
@@ -99,7 +112,7 @@ class GoalConditionedSampler:
         kind = spec["kind"]
         if kind == "future":
             k = self._future_offset(index, episode_end, float(spec.get("gamma", 0.99)),
-                                    bool(spec.get("include_current", False)))
+                                    bool(spec.get("include_current", False)), bool(spec.get("truncate", False)))
             return self._goal_from_offset(index, k, obs), k == 0, k
         if kind == "future_uniform":
             span = episode_end - index + 1
