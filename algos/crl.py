@@ -32,7 +32,7 @@ Deviations:
 |---|---|---|
 | ``train.steps = 1,000,000`` gradient steps (paper) | ambiguous: the offline config counts learner steps of 64 SGD updates (google-research PR #1198) | 1M single-batch updates is the common offline budget; stated here, override if needed. |
 | ``train.steps = 25,000`` (quick) / ``20`` (smoke) | — | About 10 min per run on one CPU thread with sampling and evaluation / seconds (docs/methods/crl.md). |
-| ``model.hidden = (256, 256)`` (quick) | (1024, 1024) | CPU budget: paper widths at batch 1024 are far too slow on one thread (docs/methods/crl.md). |
+| ``model.critic_hidden = model.actor_hidden = (256, 256)`` (quick) | (1024, 1024) | CPU budget: paper widths at batch 1024 are far too slow on one thread (docs/methods/crl.md). |
 | ``train.batch_size = 256`` (quick) | 1024 | CPU budget (B also sets the number of negatives, B − 1). |
 | ``model.goal_dims = [0, 1]`` (xy) | not stated for maze2d (AntMaze uses the xy goal indices) | Eval goals are [gx, gy, 0, 0]; set ``null`` for the full state. |
 | distribution: ``algos.nets.TanhGaussian`` in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian (acme, min scale 1e-3) | torchrl 0.15 ``TanhNormal`` host-syncs on every construction; scale = biased softplus + 1e-4. |
@@ -80,7 +80,7 @@ class ContrastiveCritic(nn.Module):
         return torch.bmm(phi, psi.transpose(1, 2))
 
 
-def contrastive_critic_loss(logits: torch.Tensor, kind: str = "nce_binary", logsumexp_coef: float = 0.01):
+def contrastive_critic_loss(logits: torch.Tensor, kind: str = "nce_binary", logsumexp_weight: float = 0.01):
     """The critic loss from logits ``[K, B, B]`` (positives on the diagonal); see the module docstring."""
     b = logits.shape[-1]
     eye = torch.eye(b, device=logits.device, dtype=logits.dtype).expand_as(logits)
@@ -89,7 +89,7 @@ def contrastive_critic_loss(logits: torch.Tensor, kind: str = "nce_binary", logs
     if kind == "infonce":
         lse = torch.logsumexp(logits, dim=-1)  # [K, B]
         diag = torch.diagonal(logits, dim1=-2, dim2=-1)
-        return (lse - diag).mean() + logsumexp_coef * lse.pow(2).mean()
+        return (lse - diag).mean() + logsumexp_weight * lse.pow(2).mean()
     raise ValueError(f"loss.contrastive must be 'nce_binary' or 'infonce', got {kind!r}")
 
 
@@ -101,12 +101,12 @@ class ContrastiveRLLoss(LossModule):
     target_critic_network_params: TensorDictParams
 
     def __init__(self, actor_net: ActorNet, critic: ContrastiveCritic, *, contrastive="nce_binary",
-                 logsumexp_coef=0.01, bc_coef=0.05, entropy_coef=0.0, goal_key="goal", autocast=None):
+                 logsumexp_weight=0.01, bc_weight=0.05, entropy_weight=0.0, goal_key="goal", autocast=None):
         super().__init__()
         self.actor_net = actor_net
         self.convert_to_functional(critic, "critic_network", create_target_params=False)
-        self.contrastive, self.logsumexp_coef = contrastive, float(logsumexp_coef)
-        self.bc_coef, self.entropy_coef = float(bc_coef), float(entropy_coef)
+        self.contrastive, self.logsumexp_weight = contrastive, float(logsumexp_weight)
+        self.bc_weight, self.entropy_weight = float(bc_weight), float(entropy_weight)
         self.goal_key, self.autocast = goal_key, autocast
         contrastive_critic_loss(torch.zeros(1, 2, 2), contrastive)  # validate the option at build time
 
@@ -116,7 +116,7 @@ class ContrastiveRLLoss(LossModule):
         with _autocast(obs.device, self.autocast):
             phi, psi = critic(obs, act, goal)
             logits = torch.bmm(phi, psi.transpose(1, 2)).float()  # [K, B, B]
-            loss_critic = contrastive_critic_loss(logits, self.contrastive, self.logsumexp_coef)
+            loss_critic = contrastive_critic_loss(logits, self.contrastive, self.logsumexp_weight)
 
             loc, scale = self.actor_net(obs, goal)
             dist = TanhGaussian(loc.float(), scale.float())
@@ -126,7 +126,7 @@ class ContrastiveRLLoss(LossModule):
             q_pi = (phi_pi.float() * psi.detach().float()).sum(-1)  # f_k(s_i, ã_i, g_i): [K, B]
             q_min = q_pi.min(0).values
             bc = -dist.log_prob(act)
-            loss_actor = ((1.0 - self.bc_coef) * (self.entropy_coef * logp_pi - q_min) + self.bc_coef * bc).mean()
+            loss_actor = ((1.0 - self.bc_weight) * (self.entropy_weight * logp_pi - q_min) + self.bc_weight * bc).mean()
         with torch.no_grad():
             diag = torch.diagonal(logits, dim1=-2, dim2=-1)
             b = logits.shape[-1]
@@ -152,10 +152,10 @@ def _profile(*, steps, batch, eval_every, log_every, hidden, repr_dim):
     return {
         "train": {"steps": steps, "batch_size": batch, "eval_every": eval_every, "log_every": log_every},
         "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
-        "model": {"hidden": list(hidden), "actor_hidden": list(hidden), "repr_dim": repr_dim, "num_critics": 2,
+        "model": {"critic_hidden": list(hidden), "actor_hidden": list(hidden), "repr_dim": repr_dim, "num_critics": 2,
                   "goal_dims": [0, 1], "ensemble_impl": "auto", "autocast": None},
         "optim": {"critic_lr": 3e-4, "actor_lr": 3e-4, "eps": 1e-7},
-        "loss": {"contrastive": "nce_binary", "logsumexp_coef": 0.01, "bc_coef": 0.05, "entropy_coef": 0.0},
+        "loss": {"contrastive": "nce_binary", "logsumexp_weight": 0.01, "bc_weight": 0.05, "entropy_weight": 0.0},
     }
 
 
@@ -175,11 +175,11 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
     impl = resolve_impl(model.get("ensemble_impl", "auto"), device)
     actor_net = ActorNet(obs_dim, goal_dim, act_dim, model["actor_hidden"], goal_dims=goal_dims, use_goal=True,
                          device=device)
-    critic = ContrastiveCritic(obs_dim, act_dim, goal_dim, model["hidden"], model["repr_dim"],
+    critic = ContrastiveCritic(obs_dim, act_dim, goal_dim, model["critic_hidden"], model["repr_dim"],
                                num_critics=model.get("num_critics", 2), goal_dims=goal_dims, impl=impl, device=device)
     loss = ContrastiveRLLoss(actor_net, critic, contrastive=loss_cfg["contrastive"],
-                             logsumexp_coef=loss_cfg["logsumexp_coef"], bc_coef=loss_cfg["bc_coef"],
-                             entropy_coef=loss_cfg.get("entropy_coef", 0.0), autocast=model.get("autocast")).to(device)
+                             logsumexp_weight=loss_cfg["logsumexp_weight"], bc_weight=loss_cfg["bc_weight"],
+                             entropy_weight=loss_cfg.get("entropy_weight", 0.0), autocast=model.get("autocast")).to(device)
     optimizers = [
         torch.optim.Adam([p for p in loss.critic_network_params.values(True, True) if p.requires_grad], lr=optim["critic_lr"], eps=optim["eps"]),
         torch.optim.Adam(loss.actor_net.parameters(), lr=optim["actor_lr"], eps=optim["eps"]),

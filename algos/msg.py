@@ -57,7 +57,7 @@ Deviations:
 | ``loss.tau = 0.05`` (quick) | 0.005 | A sparse reward must travel the goal's horizon through the EMA target, too slowly at τ = 0.005 in a short run (docs/methods/msg.md). |
 | ``loss.bc_steps = 1,500`` (quick) / ``5`` (smoke) | 50,000 | Warm-up scaled with the budget (10 % of the run; the paper's is 2.3 %). |
 | ``model.autocast = None`` (fp32, all profiles) | fp32 | bf16 autocast ("bf16") is available but measured slower on this CPU (docs/methods/msg.md). |
-| ``loss.alpha_init = 1.0``, ``optim.alpha_lr = 3e-4`` (quick: 3e-3) | not verifiable (acme SAC defaults) | SAC defaults; at 3e-4 log α moves too slowly for a 15k-step run. |
+| ``loss.init_alpha = 1.0``, ``optim.alpha_lr = 3e-4`` (quick: 3e-3) | not verifiable (acme SAC defaults) | SAC defaults; at 3e-4 log α moves too slowly for a 15k-step run. |
 | ``optim.actor_lr = 3e-4`` (quick) | 3e-5 | At 3e-5 a short run's actor stays at its BC initialisation (docs/methods/msg.md). |
 | ``loss.td_weight = "uniform"`` (w ~ U(0, 2)) | U(0, 2) | As published; "none" gives w ≡ 1 (the authors report no difference). |
 | member reduction: Σ_k of per-member means | per-member losses | Each member gets the gradient of a standalone critic; with Adam a 1/K factor would not matter. |
@@ -143,7 +143,7 @@ class MSGLoss(LossModule):
     target_qvalue_network_params: TensorDictParams
 
     def __init__(self, actor_net: ActorNet, qvalue: EnsembleQ, *, gamma=0.99, cql_alpha=0.1, beta=-8.0,
-                 td_weight="uniform", bc_steps=50_000, target_entropy=None, alpha_init=1.0, reward="sparse",
+                 td_weight="uniform", bc_steps=50_000, target_entropy=None, init_alpha=1.0, reward="sparse",
                  terminate_at_goal=False, goal_key="goal", autocast=None, act_dim=2):
         super().__init__()
         self.actor_net = actor_net
@@ -159,7 +159,7 @@ class MSGLoss(LossModule):
         self.register_buffer("_bc_flag", torch.tensor(float(self.bc_phase), device=device))
         self.register_load_state_dict_post_hook(_restore_bc_phase)
         self.target_entropy = float(-act_dim if target_entropy is None else target_entropy)
-        self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init), device=device))
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(init_alpha), device=device))
         self.goal_key, self.autocast = goal_key, autocast
 
     def on_step(self, steps_done: int) -> None:
@@ -247,7 +247,7 @@ def _profile(*, steps, batch, eval_every, log_every, goals, num_critics, hidden,
                   "goal_dims": goal_dims, "ensemble_impl": impl, "autocast": autocast},
         "optim": {"critic_lr": 3e-4, "actor_lr": actor_lr, "alpha_lr": alpha_lr},
         "loss": {"gamma": 0.99, "tau": tau, "cql_alpha": 0.1, "beta": -8.0, "td_weight": "uniform",
-                 "bc_steps": bc_steps, "target_entropy": None, "alpha_init": 1.0, "reward": reward,
+                 "bc_steps": bc_steps, "target_entropy": None, "init_alpha": 1.0, "reward": reward,
                  "terminate_at_goal": terminate_at_goal},
     }
 
@@ -289,7 +289,7 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
                        use_goal=use_goal, impl=impl, device=device)
     loss = MSGLoss(actor_net, qvalue, gamma=loss_cfg["gamma"], cql_alpha=loss_cfg["cql_alpha"], beta=loss_cfg["beta"],
                    td_weight=loss_cfg["td_weight"], bc_steps=loss_cfg["bc_steps"],
-                   target_entropy=loss_cfg.get("target_entropy"), alpha_init=loss_cfg["alpha_init"],
+                   target_entropy=loss_cfg.get("target_entropy"), init_alpha=loss_cfg["init_alpha"],
                    reward=loss_cfg["reward"], terminate_at_goal=loss_cfg["terminate_at_goal"],
                    autocast=model.get("autocast"), act_dim=act_dim).to(device)
     optimizers = [

@@ -91,8 +91,8 @@ Profiles and knobs
   records keep their config hash): ``loss.push_near_goals`` and ``loss.actor_future_goals`` (above),
   ``optim.cosine_decay`` (lrs that decay to 0 over ``train.steps``), ``model.iqe_fixed_alpha`` (hold the IQE
   max-mean mix α at a value instead of learning it).
-- ``model.bf16`` (autocast; the IQE stays float32): off in every profile; not safe to switch on as it stands
-  (docs/methods/qrl.md). ``GCRL_IQE_KERNEL`` (environment): ``auto`` | ``native`` | ``torch`` IQE form.
+- ``model.autocast`` (``None`` = fp32, or ``"bf16"``; the IQE stays float32): ``None`` in every profile; not safe
+  to switch on as it stands (docs/methods/qrl.md). ``GCRL_IQE_KERNEL`` (environment): ``auto`` | ``native`` | ``torch`` IQE form.
 
 Deviations
 ==========
@@ -101,9 +101,9 @@ Deviations
 |---|---|---|
 | ``train.steps = 20,000`` (quick) | 200,000 | CPU budget (one thread, ~10–15 min per run). |
 | ``train.batch_size = 256`` (quick) | 4,096 | CPU budget (a paper step is ~1.2–1.8 TFLOP). |
-| ``model.encoder = model.dynamics = [128, 128, 128]``, ``model.latent_dim = 64`` (quick) | 1024 × 3, latent 256 | CPU budget; the size a planning prototype learned with at 20k steps (docs/methods/qrl.md). |
-| ``model.projector = [128, 128]``, ``model.iqe_components = 8``, ``model.iqe_dim_per_component = 16`` (quick) | 1024 × 2 → 2048 = 64 × 32 | CPU budget (the IQE sort dominates small configs); the prototype's size. |
-| ``model.actor = [256, 256, 256]`` (quick) | 1024 × 4 | CPU budget. |
+| ``model.encoder_hidden = model.dynamics_hidden = [128, 128, 128]``, ``model.latent_dim = 64`` (quick) | 1024 × 3, latent 256 | CPU budget; the size a planning prototype learned with at 20k steps (docs/methods/qrl.md). |
+| ``model.projector_hidden = [128, 128]``, ``model.iqe_components = 8``, ``model.iqe_dim_per_component = 16`` (quick) | 1024 × 2 → 2048 = 64 × 32 | CPU budget (the IQE sort dominates small configs); the prototype's size. |
+| ``model.actor_hidden = [256, 256, 256]`` (quick) | 1024 × 4 | CPU budget. |
 | ``optim.lambda_lr = 1e-2 · 200,000 / train.steps`` (= 0.1 at 20k; quick) | 1e-2 | Budget-aware dual ascent (Profiles and knobs), so λ can reach the values the constraint needs. |
 | ``optim.actor_lr = 1e-3`` (quick) | 3e-5 | The actor has ~10k steps once the critic is feasible, and the budget-scaled 3e-4 left it behind (docs/methods/qrl.md). |
 | ``optim.critic_lr = 2e-3`` (quick) | 5e-4 | 16× smaller networks and 10× fewer steps; the prototype's working value, not budget-scaled. |
@@ -127,6 +127,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import LossModule
 
 from algos import iqe_native
+from algos.nets import _autocast
 from bench.core.agent import Agent
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -305,9 +306,9 @@ class QuasimetricCritic(nn.Module):
         super().__init__()
         latent = m["latent_dim"]
         self.iqe = IQE(m["iqe_components"], m["iqe_dim_per_component"], opt_in(m, "model.iqe_fixed_alpha"))
-        self.encoder = mlp(obs_dim, m["encoder"], latent)
-        self.projector = mlp(latent, m["projector"], self.iqe.input_size)
-        self.dynamics = mlp(latent + act_dim, m["dynamics"], latent, zero_last=True)
+        self.encoder = mlp(obs_dim, m["encoder_hidden"], latent)
+        self.projector = mlp(latent, m["projector_hidden"], self.iqe.input_size)
+        self.dynamics = mlp(latent + act_dim, m["dynamics_hidden"], latent, zero_last=True)
         self.raw_lagrange = nn.Parameter(torch.tensor(softplus_inverse(init_lambda)))
 
     def model_parameters(self) -> list[nn.Parameter]:
@@ -397,7 +398,7 @@ class QRLLoss(LossModule):
     default_value_estimator = None
 
     def __init__(self, critics: Sequence[QuasimetricCritic], actor: GoalConditionedGaussian, loss_cfg: dict,
-                 bf16: bool = False, compile: bool = False):
+                 autocast: str | None = None, compile: bool = False):
         super().__init__()
         self.critics = nn.ModuleList(critics)
         self.actor = actor
@@ -410,7 +411,7 @@ class QRLLoss(LossModule):
         self.bc_clip = float(loss_cfg.get("bc_clip", 0.999))
         self.actor_future_goals = bool(opt_in(loss_cfg, "loss.actor_future_goals"))
         self.push_near_goals = int(opt_in(loss_cfg, "loss.push_near_goals"))
-        self.bf16 = bf16
+        self.autocast = autocast
         self._terms = torch.compile(self._compute_terms) if compile else self._compute_terms
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -481,7 +482,7 @@ class QRLLoss(LossModule):
 
     def _compute_terms(self, s, s_next, a, g_future):
         losses, metrics, latents = {}, {}, []
-        with torch.autocast(s.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+        with _autocast(s.device, self.autocast):
             near = self._near_goal_indices(s, s_next)
             for k, critic in enumerate(self.critics):
                 (push, constraint, dynamics), lat, m = self._critic_terms(critic, s, s_next, a, near)
@@ -526,9 +527,9 @@ PROFILES: dict[str, dict] = {
     "paper": {
         "train": {"steps": _PAPER_STEPS, "batch_size": 4096, "eval_every": 20_000, "log_every": 1000},
         "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
-        "model": {"num_critics": 2, "encoder": [1024, 1024, 1024], "latent_dim": 256, "projector": [1024, 1024],
-                  "iqe_components": 64, "iqe_dim_per_component": 32, "dynamics": [1024, 1024, 1024],
-                  "actor": [1024, 1024, 1024, 1024], "bf16": False, "compile": False},
+        "model": {"num_critics": 2, "encoder_hidden": [1024, 1024, 1024], "latent_dim": 256, "projector_hidden": [1024, 1024],
+                  "iqe_components": 64, "iqe_dim_per_component": 32, "dynamics_hidden": [1024, 1024, 1024],
+                  "actor_hidden": [1024, 1024, 1024, 1024], "autocast": None, "compile": False},
         "optim": {"critic_lr": 5e-4, "lambda_lr": 1e-2, "actor_lr": 3e-5, "weight_decay": 0.0,
                   "budget_reference_steps": None, "budget_scaled": []},
         "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
@@ -537,9 +538,9 @@ PROFILES: dict[str, dict] = {
     "quick": {
         "train": {"steps": 20_000, "batch_size": 256, "eval_every": 5_000, "log_every": 250},
         "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
-        "model": {"num_critics": 2, "encoder": [128, 128, 128], "latent_dim": 64, "projector": [128, 128],
-                  "iqe_components": 8, "iqe_dim_per_component": 16, "dynamics": [128, 128, 128],
-                  "actor": [256, 256, 256], "bf16": False, "compile": False},
+        "model": {"num_critics": 2, "encoder_hidden": [128, 128, 128], "latent_dim": 64, "projector_hidden": [128, 128],
+                  "iqe_components": 8, "iqe_dim_per_component": 16, "dynamics_hidden": [128, 128, 128],
+                  "actor_hidden": [256, 256, 256], "autocast": None, "compile": False},
         "optim": {"critic_lr": 2e-3, "lambda_lr": 1e-2, "actor_lr": 1e-3, "weight_decay": 0.0,
                   "budget_reference_steps": _PAPER_STEPS, "budget_scaled": ["lambda_lr"]},
         "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
@@ -548,9 +549,9 @@ PROFILES: dict[str, dict] = {
     "smoke": {
         "train": {"steps": 30, "batch_size": 64, "eval_every": 30, "log_every": 10},
         "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
-        "model": {"num_critics": 2, "encoder": [32], "latent_dim": 16, "projector": [32],
-                  "iqe_components": 4, "iqe_dim_per_component": 8, "dynamics": [32],
-                  "actor": [32], "bf16": False, "compile": False},
+        "model": {"num_critics": 2, "encoder_hidden": [32], "latent_dim": 16, "projector_hidden": [32],
+                  "iqe_components": 4, "iqe_dim_per_component": 8, "dynamics_hidden": [32],
+                  "actor_hidden": [32], "autocast": None, "compile": False},
         "optim": {"critic_lr": 5e-4, "lambda_lr": 1e-2, "actor_lr": 3e-5, "weight_decay": 0.0,
                   "budget_reference_steps": None, "budget_scaled": []},
         "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
@@ -572,8 +573,8 @@ def effective_lrs(cfg: dict) -> dict[str, float]:
 def build_loss(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> QRLLoss:
     m, lc = cfg["model"], cfg["loss"]
     critics = [QuasimetricCritic(obs_dim, act_dim, m, lc["init_lambda"]) for _ in range(m["num_critics"])]
-    actor = GoalConditionedGaussian(obs_dim, goal_dim, act_dim, m["actor"])
-    return QRLLoss(critics, actor, lc, bf16=m.get("bf16", False), compile=m.get("compile", False)).to(device)
+    actor = GoalConditionedGaussian(obs_dim, goal_dim, act_dim, m["actor_hidden"])
+    return QRLLoss(critics, actor, lc, autocast=m.get("autocast"), compile=m.get("compile", False)).to(device)
 
 
 def cosine_factor(steps_done: int, total_steps: int) -> float:

@@ -57,7 +57,7 @@ def test_infonce_value_and_gradient_match_hand_computation():
     torch.manual_seed(1)
     k, b = 2, 5
     logits = torch.randn(k, b, b, dtype=torch.float64, requires_grad=True)
-    loss = crl.contrastive_critic_loss(logits, "infonce", logsumexp_coef=0.01)
+    loss = crl.contrastive_critic_loss(logits, "infonce", logsumexp_weight=0.01)
     l = logits.detach()
     lse = torch.logsumexp(l, -1)
     expected = (lse - torch.diagonal(l, dim1=-2, dim2=-1)).mean() + 0.01 * (lse ** 2).mean()
@@ -89,7 +89,7 @@ def test_loss_module_critic_term_equals_logit_formula_and_gradients_are_separate
 
 
 def test_actor_bc_term_is_data_log_likelihood():
-    _, agent = _agent(bc_coef=1.0)
+    _, agent = _agent(bc_weight=1.0)
     loss, td = agent.loss_module, _batch()
     out = loss(td)
     loc, scale = loss.actor_net(td["observation"], td["goal"])
@@ -135,8 +135,8 @@ def test_profiles_follow_the_contract():
         assert prof["sampler"]["goals"] == {"goal": {"kind": "future", "gamma": 0.99}}
     paper = crl.PROFILES["paper"]
     assert paper["train"]["batch_size"] == 1024 and paper["model"]["repr_dim"] == 16
-    assert paper["model"]["hidden"] == [1024, 1024] and paper["optim"]["eps"] == 1e-7
-    assert paper["optim"]["critic_lr"] == 3e-4 and paper["loss"]["bc_coef"] == 0.05
+    assert paper["model"]["critic_hidden"] == [1024, 1024] and paper["optim"]["eps"] == 1e-7
+    assert paper["optim"]["critic_lr"] == 3e-4 and paper["loss"]["bc_weight"] == 0.05
     assert paper["loss"]["contrastive"] == "nce_binary"
 
 

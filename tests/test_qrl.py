@@ -491,7 +491,7 @@ def test_cosine_decay_of_chosen_learning_rates():
     not torch.cuda.is_available(), reason="no CUDA device on this machine"))])
 def test_runs_on_device_and_bf16(device):
     cfg = _smoke_cfg()
-    cfg["model"]["bf16"] = True
+    cfg["model"]["autocast"] = "bf16"
     agent = qrl.make_agent(cfg, 4, 4, 2, device)
     out = _step(agent, _batch().to(device))
     assert all(torch.isfinite(v).all() and v.device.type == device for v in out.values())
@@ -500,10 +500,10 @@ def test_runs_on_device_and_bf16(device):
 def test_profiles_paper_is_published_and_quick_budget_rule():
     p = qrl.PROFILES["paper"]
     assert p["train"]["batch_size"] == 4096 and p["train"]["steps"] == 200_000
-    assert p["model"]["encoder"] == [1024] * 3 and p["model"]["latent_dim"] == 256
-    assert p["model"]["projector"] == [1024] * 2 and p["model"]["dynamics"] == [1024] * 3
+    assert p["model"]["encoder_hidden"] == [1024] * 3 and p["model"]["latent_dim"] == 256
+    assert p["model"]["projector_hidden"] == [1024] * 2 and p["model"]["dynamics_hidden"] == [1024] * 3
     assert p["model"]["iqe_components"] * p["model"]["iqe_dim_per_component"] == 2048
-    assert p["model"]["iqe_dim_per_component"] == 32 and p["model"]["actor"] == [1024] * 4
+    assert p["model"]["iqe_dim_per_component"] == 32 and p["model"]["actor_hidden"] == [1024] * 4
     assert p["loss"] == {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
                          "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.05, "bc_clip": 0.999}
     assert qrl.effective_lrs(p) == {"critic_lr": 5e-4, "lambda_lr": 1e-2, "actor_lr": 3e-5}
@@ -551,7 +551,7 @@ def train_graph_critic(steps: int, seed: int = 0, lr: float = 3e-3, lambda_lr: f
     n, edges, dist = _graph()
     torch.manual_seed(seed)
     cfg = _smoke_cfg(softplus_beta=0.1, softplus_offset=15.0, dynamics_weight=0.0)  # online defaults: d* ≤ 15
-    cfg["model"].update({"num_critics": 1, "encoder": [64, 64], "latent_dim": 32, "projector": [64],
+    cfg["model"].update({"num_critics": 1, "encoder_hidden": [64, 64], "latent_dim": 32, "projector_hidden": [64],
                          "iqe_components": 8, "iqe_dim_per_component": 8})
     loss = qrl.build_loss(cfg, n, n, 1, "cpu")
     critic = loss.critics[0]
@@ -604,7 +604,7 @@ def test_learned_distance_tracks_maze_geodesic(umaze_data):
     from bench.tasks.maze2d import mazes
     torch.manual_seed(0)
     cfg = _smoke_cfg()
-    cfg["model"].update({"num_critics": 1, "encoder": [128, 128], "latent_dim": 64, "projector": [128],
+    cfg["model"].update({"num_critics": 1, "encoder_hidden": [128, 128], "latent_dim": 64, "projector_hidden": [128],
                          "iqe_components": 8, "iqe_dim_per_component": 16})
     loss = qrl.build_loss(cfg, 4, 4, 2, "cpu")
     critic = loss.critics[0]

@@ -13,7 +13,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import IO, Any, Callable
 
-SCHEMA_VERSION = 1  # docs/interfaces.md; bump when a record's meaning changes
+SCHEMA_VERSION = 2  # docs/interfaces.md; bump when a record's meaning changes (and add a migration: bench/core/migrate.py)
 EXECUTION_KEYS = ("threads",)  # how a run executes, not what it computes: left out of the hash
 VERSION_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium-robotics", "mujoco", "minari", "numpy")
 

@@ -114,10 +114,10 @@ def update_flops(m: dict, batch: int, obs_dim: int = 4, act_dim: int = 2) -> flo
     """Matmul FLOPs of forward + backward: 2·MACs forward, 2·MACs for each of grad-input and grad-weight.
     First layers fed by data need no grad-input; frozen critic passes in the actor term need no grad-weight."""
     lat, iqe_in = m["latent_dim"], m["iqe_components"] * m["iqe_dim_per_component"]
-    enc = _mlp_macs([obs_dim, *m["encoder"], lat])
-    dyn = _mlp_macs([lat + act_dim, *m["dynamics"], lat])
-    proj = _mlp_macs([lat, *m["projector"], iqe_in])
-    act = _mlp_macs([2 * obs_dim, *m["actor"], 2 * act_dim])
+    enc = _mlp_macs([obs_dim, *m["encoder_hidden"], lat])
+    dyn = _mlp_macs([lat + act_dim, *m["dynamics_hidden"], lat])
+    proj = _mlp_macs([lat, *m["projector_hidden"], iqe_in])
+    act = _mlp_macs([2 * obs_dim, *m["actor_hidden"], 2 * act_dim])
     per_critic = (2 * batch * (4 * enc[0] + 6 * enc[1])  # encoder on [s, s']
                   + batch * 6 * sum(dyn)  # dynamics on z
                   + 3 * batch * 6 * sum(proj)  # projector on [z, z', ẑ']
@@ -133,9 +133,9 @@ def update_flops(m: dict, batch: int, obs_dim: int = 4, act_dim: int = 2) -> flo
 def _config(widths: int, latent: int, comps: int, dims: int, actor: list[int], batch: int, bf16: bool) -> dict:
     cfg = copy.deepcopy(qrl.PROFILES["paper"])
     cfg["algo"] = "qrl"
-    cfg["model"].update({"encoder": [widths] * 3, "latent_dim": latent, "projector": [widths] * 2,
-                         "iqe_components": comps, "iqe_dim_per_component": dims, "dynamics": [widths] * 3,
-                         "actor": actor, "bf16": bf16})
+    cfg["model"].update({"encoder_hidden": [widths] * 3, "latent_dim": latent, "projector_hidden": [widths] * 2,
+                         "iqe_components": comps, "iqe_dim_per_component": dims, "dynamics_hidden": [widths] * 3,
+                         "actor_hidden": actor, "autocast": "bf16" if bf16 else None})
     cfg["train"]["batch_size"] = batch
     return cfg
 
@@ -156,7 +156,7 @@ def time_update(cfg: dict, device, reps: int, warmup: int, official_structure: b
     agent = qrl.make_agent(cfg, 4, 4, 2, device)
     if official_structure:  # same parameters, official computation structure
         ours = agent.loss_module
-        agent.loss_module = OfficialStructureLoss(list(ours.critics), ours.actor, cfg["loss"], bf16=ours.bf16)
+        agent.loss_module = OfficialStructureLoss(list(ours.critics), ours.actor, cfg["loss"], autocast=ours.autocast)
         # and the official optimizer implementation: torch's default (for-loop) AdamW, not the fused one we use
         agent.optimizers = [torch.optim.AdamW(o.param_groups[0]["params"], lr=o.param_groups[0]["lr"],
                                               weight_decay=o.param_groups[0]["weight_decay"])

@@ -1,0 +1,109 @@
+"""bench.core.migrate: schema-1 records (real committed ones, trimmed) migrate to the hash the resolvers now give the
+same run, so a sweep classifies them "ok" and does not rerun them; migrating twice is the identity; ``bench
+migrate`` rewrites a results folder in place and counts what it did."""
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from bench.core.migrate import RENAMES_V2, migrate_record, migrate_results, rename_keys, rename_overrides
+from bench.core.records import SCHEMA_VERSION, canonical, config_hash, write_json_atomic
+from bench.suites import suite as suites
+from bench.suites.runner import protocols_override, suite_backend
+
+REPO = Path(__file__).resolve().parents[1]
+# Real committed schema-1 records (results/runs/<key>.json before the schema-2 migration), one per method family
+# and both suites; curves, episode lists and the recorded Deviations text trimmed (the migration does not read them).
+SCHEMA1 = json.loads((REPO / "tests" / "data" / "records_schema1.json").read_text())
+
+
+def runner_config(record: dict) -> dict:
+    """The config the runner resolves for this record's run today (bench.suites.runner.build_plan: the sweep's
+    overrides, then the suite's protocols and the threads)."""
+    ru = record["runner"]
+    suite = suites.load_suite(ru["suite"])
+    overrides = list(ru["overrides"]) + [protocols_override(ru["protocols"]), f"threads={int(ru['threads'])}"]
+    return suite_backend(suite).resolve(record["algo"], record["maze"], record["profile"], record["seed"], overrides)
+
+
+def test_schema_is_2():
+    assert SCHEMA_VERSION == 2
+    assert all(rec["schema"] == 1 for rec in SCHEMA1.values())
+
+
+@pytest.mark.parametrize("key", sorted(SCHEMA1))
+def test_migrated_record_matches_todays_config_and_is_kept_by_a_sweep(key, tmp_path):
+    old = SCHEMA1[key]
+    frozen = copy.deepcopy(old)
+    new = migrate_record(old)
+    assert old == frozen  # pure: the argument is untouched
+    cfg = runner_config(old)
+    assert new["config"] == canonical(cfg)
+    assert new["config_hash"] == new["runner"]["config_hash"] == config_hash(cfg)
+    assert new["schema"] == new["config"]["schema"] == 2
+    # everything but the config, its hashes and the schema is as it was
+    strip = lambda r: {k: v for k, v in r.items() if k not in ("config", "config_hash", "schema", "runner")}  # noqa: E731
+    assert strip(new) == strip(old)
+    assert {k: v for k, v in new["runner"].items() if k != "config_hash"} == \
+           {k: v for k, v in old["runner"].items() if k != "config_hash"}
+    suite, algo, maze, name = key.split("/")
+    path = suites.record_path(tmp_path, suite, algo, maze, old["profile"], old["seed"])
+    write_json_atomic(path, old)
+    assert suites.classify_record(path, config_hash(cfg))[0] == "schema"  # unmigrated: a sweep would rerun it
+    write_json_atomic(path, new)
+    assert suites.classify_record(path, config_hash(cfg))[0] == "ok"
+
+
+@pytest.mark.parametrize("key", sorted(SCHEMA1))
+def test_migrating_twice_is_the_identity(key):
+    once = migrate_record(SCHEMA1[key])
+    assert migrate_record(once) == once
+
+
+def test_renames_keep_position_and_convert_bf16():
+    cfg = {"model": {"actor": [8], "bf16": True, "compile": False}, "loss": {"bc_weight": 0.5}}
+    out = rename_keys(cfg, RENAMES_V2["qrl"], {"model.autocast": lambda v: "bf16" if v else None})
+    assert list(out["model"]) == ["actor_hidden", "autocast", "compile"] and out["model"]["autocast"] == "bf16"
+    assert cfg["model"]["bf16"] is True  # a copy
+    rec = {"schema": 1, "status": "ok", "algo": "qrl", "config": {"algo": "qrl", "schema": 1,
+                                                                  "model": {"bf16": False}}}
+    assert migrate_record(rec)["config"]["model"] == {"autocast": None}
+    assert rename_overrides(["loss.bc_coef=0.1", "train.steps=5"], RENAMES_V2["crl"]) == \
+        ["loss.bc_weight=0.1", "train.steps=5"]
+    assert rename_overrides(["model.bf16=true"], RENAMES_V2["qrl"], {"model.autocast": lambda v: "bf16" if v else None}) \
+        == ["model.autocast=bf16"]
+    with pytest.raises(ValueError, match="no migration from record schema 7"):
+        migrate_record({"schema": 7, "status": "ok", "config": {}})
+
+
+def test_bench_migrate_rewrites_in_place_and_counts(tmp_path, capsys):
+    from bench import cli
+
+    for key, rec in SCHEMA1.items():
+        suite, algo, maze, name = key.split("/")
+        write_json_atomic(tmp_path / "runs" / suite / algo / maze / f"{name}.json", rec)
+    (tmp_path / "perf.json").write_text("[]")
+    assert cli.main(["migrate", "--results-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "runs/qrl_maze2d: 5 record(s) migrated" in out and "runs/vip_offline_rl: 4 record(s) migrated" in out
+    files = {p: p.read_bytes() for p in tmp_path.rglob("*.json")}
+    for key in SCHEMA1:
+        suite, algo, maze, name = key.split("/")
+        assert json.loads((tmp_path / "runs" / suite / algo / maze / f"{name}.json").read_text()) == \
+            migrate_record(SCHEMA1[key])
+    again = migrate_results(tmp_path)
+    assert sum(again["migrated"].values()) == 0 and again["current"] == len(SCHEMA1)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*.json")} == files
+
+
+def test_committed_records_are_current_and_kept_by_a_sweep():
+    """Every committed record (results/runs) is at the current schema and its hash is today's resolved config's."""
+    paths = sorted((REPO / "results" / "runs").rglob("*.json"))
+    assert len(paths) >= 101
+    for path in paths:
+        rec = json.loads(path.read_text())
+        assert suites.classify_record(path, config_hash(runner_config(rec)))[0] == "ok", path
