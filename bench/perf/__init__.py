@@ -12,7 +12,7 @@ import torch
 from bench.perf.common import gemm_peak_gflops
 
 GROUPS = {"foundation": "bench.perf.foundation", "qrl": "bench.perf.qrl", "crl_msg": "bench.perf.crl_msg",
-          "vip": "bench.perf.vip"}
+          "vip": "bench.perf.vip", "mppi": "bench.perf.mppi"}
 
 
 def _cell(value) -> str:
