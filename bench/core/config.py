@@ -12,6 +12,11 @@ from typing import Any, Iterable
 
 PROFILES = ("paper", "quick", "smoke")
 
+
+class ConfigError(ValueError):
+    """A bad config value: one line naming the key, the value and what is valid."""
+
+
 def check_profile(profile: str) -> str:
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
@@ -64,6 +69,68 @@ def apply_override(cfg: dict, assignment: str, opt_in_keys: Iterable[str] = (),
     if last not in node and last not in opt_in and tuple(path[:-1]) not in set(map(tuple, open_sections)):
         raise KeyError(f"unknown config key {dotted!r}: {last!r} is not in {where}; valid: "
                        f"{', '.join(sorted(node) + opt_in)}")
-    node[last] = parse_value(text)
+    value = parse_value(text)
+    reference = node.get(last, dict(opt_in_keys).get(".".join(path)) if isinstance(opt_in_keys, dict) else None)
+    check_type(dotted.strip(), text, value, reference)
+    node[last] = value
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true / false"
+    if isinstance(value, int):
+        return "an integer"
+    if isinstance(value, float):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "a JSON list"
+    return "a JSON object" if isinstance(value, dict) else type(value).__name__
+
+
+def check_type(key: str, text: str, value: Any, reference: Any) -> None:
+    """``value`` (parsed from ``text``) must have the type of the profile's ``reference`` value (an integer for an
+    integer, a number for a float, a JSON list for a list, …); a ``None`` reference accepts anything."""
+    if reference is None:
+        return
+    if isinstance(reference, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(reference, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(reference, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif isinstance(reference, (list, dict, str)):
+        ok = isinstance(value, type(reference))
+        if ok and isinstance(reference, list) and reference and value:
+            element = reference[0]
+            ok = all(type(v) is type(element) or (isinstance(element, float) and isinstance(v, int)
+                                                   and not isinstance(v, bool)) for v in value)
+    else:
+        ok = True
+    if not ok:
+        hint = " (not valid JSON)" if isinstance(value, str) and not isinstance(reference, str) else ""
+        raise ConfigError(f"{key}={text}: expected {_describe(reference)} like {json.dumps(reference)}, got "
+                          f"{_describe(value)}{hint}")
+
+
+def get_dotted(cfg: dict, key: str, default: Any = None) -> Any:
+    node: Any = cfg
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return default
+        node = node[part]
+    return node
+
+
+def check_ranges(cfg: dict, ranges: dict[str, tuple[float | None, float | None]]) -> None:
+    """Each ``key: (low, high)`` of ``ranges`` present in ``cfg`` must lie in [low, high] (None: unbounded)."""
+    for key, (low, high) in ranges.items():
+        value = get_dotted(cfg, key)
+        if value is None or isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        if (low is not None and value < low) or (high is not None and value > high):
+            bounds = (f"≥ {low}" if high is None else f"≤ {high}" if low is None else f"in [{low}, {high}]")
+            raise ConfigError(f"{key}={value}: must be {bounds}")
 
 

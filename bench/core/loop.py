@@ -63,6 +63,9 @@ def failure(error: BaseException, phase: str | None = None, step: int | None = N
             isinstance(error, NonFiniteLoss) else str(error), "traceback": traceback.format_exc()[-4000:]}
 
 
+LOGGERS = ("csv", "tensorboard", "wandb", "none")
+
+
 def make_logger(backend: str, name: str, log_dir: str | Path, config: dict | None = None):
     """A TorchRL logger (csv, tensorboard, wandb) or None."""
     if backend == "csv":
@@ -79,7 +82,7 @@ def make_logger(backend: str, name: str, log_dir: str | Path, config: dict | Non
         return WandbLogger(exp_name=name, project="gcrl-bench", config=config)
     if backend == "none":
         return None
-    raise ValueError(f"logger.backend: unknown backend {backend!r}; valid: csv, tensorboard, wandb, none")
+    raise ValueError(f"logger.backend: unknown backend {backend!r}; valid: {', '.join(LOGGERS)}")
 
 
 def update(agent, batch):

@@ -19,7 +19,7 @@ import torch
 
 import algos
 from bench.core import artifacts, loop
-from bench.core.config import apply_override, check_profile, deep_merge
+from bench.core.config import ConfigError, apply_override, check_profile, check_ranges, deep_merge
 from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, read_record, write_record
 from bench.tasks.maze2d import datasets, evaluate, pictures
 from bench.tasks.maze2d.datasets import PROFILE_SIZES
@@ -79,7 +79,34 @@ def resolve(algo: str, maze: str, profile: str, seed: int = 0, overrides: Iterab
     if cfg["eval"]["protocols"] is None:
         has_tasks = bool(MAZES[cfg["maze"]].ogbench_tasks)
         cfg["eval"]["protocols"] = ["single_goal", "multi_goal"] + (["ogbench_tasks"] if has_tasks else [])
+    validate(cfg)
     return cfg
+
+
+# what a run's values must satisfy beyond their types (checked before any work starts)
+RANGES = {"seed": (0, None), "threads": (1, None), "dataset.size": (1, None), "dataset.seed": (0, None),
+          "train.steps": (0, None), "train.batch_size": (1, None), "train.log_every": (1, None),
+          "train.eval_every": (0, None), "train.checkpoint_every": (0, None), "eval.episodes": (1, None),
+          "eval.curve_episodes": (1, None), "eval.seed": (0, None), "sampler.success_radius": (0.0, None)}
+
+
+def validate(cfg: dict) -> None:
+    """Ranges, protocols, device and logger of a resolved config: one ConfigError line naming the key."""
+    check_ranges(cfg, RANGES)
+    module, _ = algos.get(cfg["algo"])
+    check_ranges(cfg, getattr(module, "CONFIG_RANGES", {}))
+    for protocol in cfg["eval"]["protocols"]:
+        if protocol not in evaluate.PROTOCOLS:
+            raise ConfigError(f"eval.protocols: unknown protocol {protocol!r}; valid: {', '.join(evaluate.PROTOCOLS)}")
+        if protocol == "ogbench_tasks" and not MAZES[cfg["maze"]].ogbench_tasks:
+            raise ConfigError(f"eval.protocols: maze {cfg['maze']!r} has no ogbench_tasks (only medium and large do)")
+    device = str(cfg["device"])
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device={device}: this torch build sees no CUDA device; valid here: cpu")
+    if not (device == "cpu" or device.startswith("cuda") or device == "mps"):
+        raise ConfigError(f"device={device}: valid: cpu, cuda, cuda:<index>")
+    if cfg["logger"]["backend"] not in loop.LOGGERS:
+        raise ConfigError(f"logger.backend={cfg['logger']['backend']}: valid: {', '.join(loop.LOGGERS)}")
 
 
 def resolve_goal_specs(cfg: dict) -> dict[str, dict]:
@@ -123,8 +150,6 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     loop.seed_everything(cfg["seed"])
     started = time.perf_counter()
 
-    for protocol in cfg["eval"]["protocols"]:
-        evaluate.check_protocol(protocol)
     name = datasets.dataset_name(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]))
     data = datasets.load(name, device=device, root=cfg["dataset"]["root"])
     manifest = datasets.read_manifest(name, cfg["dataset"]["root"])
