@@ -14,6 +14,7 @@ ALGORITHMS: dict[str, str] = {
     "crl": "algos.crl:PROFILES",
     "msg": "algos.msg:PROFILES",
     "msg_her": "algos.msg:HER_PROFILES",
+    "mppi": "algos.mppi:PROFILES",
 }
 
 

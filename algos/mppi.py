@@ -35,6 +35,7 @@ Deviations (the paper gives none of K, H, λ, σ; ``paper`` holds the values cho
 | sample 1 = the noise-free mean | not specified | Keeps the warm-started plan among the candidates. |
 | quick: ``samples = 32``, ``horizon = 24`` | 1000 / 64 | 2-core CPU budget (docs/methods/mppi.md: episodes/s). |
 | smoke: ``samples = 8``, ``horizon = 8`` | 1000 / 64 | Plumbing check in seconds, not meant to score. |
+| quick: ``eval.episodes = 50`` per protocol (suite methods: 500) | a few hundred episodes | Planning is the evaluation's cost (≈ 0.1–0.3 episodes/s here at quick, docs/methods/mppi.md). |
 """
 from __future__ import annotations
 
@@ -42,14 +43,29 @@ from typing import Callable
 
 import torch
 
+PLANNER = True  # nothing to train: the experiment builds the model and the cost and calls make_planner
+
 PROFILES = {
-    "paper": {"planner": {"horizon": 64, "samples": 1000, "temperature": 1.0, "noise_std": 0.5, "iterations": 1,
-                          "cost": "sparse"}},
-    "quick": {"planner": {"horizon": 24, "samples": 32, "temperature": 1.0, "noise_std": 0.5, "iterations": 1,
-                          "cost": "sparse"}},
-    "smoke": {"planner": {"horizon": 8, "samples": 8, "temperature": 1.0, "noise_std": 0.5, "iterations": 1,
-                          "cost": "sparse"}},
+    "paper": {"planner": {"model": "simulator", "horizon": 64, "samples": 1000, "temperature": 1.0,
+                          "noise_std": 0.5, "iterations": 1, "cost": "sparse"},
+              "train": {"steps": 0}},
+    "quick": {"planner": {"model": "simulator", "horizon": 24, "samples": 32, "temperature": 1.0,
+                          "noise_std": 0.5, "iterations": 1, "cost": "sparse"},
+              "train": {"steps": 0}, "eval": {"episodes": 50}},
+    "smoke": {"planner": {"model": "simulator", "horizon": 8, "samples": 8, "temperature": 1.0, "noise_std": 0.5,
+                          "iterations": 1, "cost": "sparse"},
+              "train": {"steps": 0}, "eval": {"episodes": 4}},
 }
+CONFIG_RANGES = {"planner.horizon": (1, None), "planner.samples": (1, None), "planner.temperature": (1e-12, None),
+                 "planner.noise_std": (0.0, None), "planner.iterations": (1, None)}
+
+
+def make_planner(cfg: dict, model: Callable, cost: Callable, generator: torch.Generator) -> "MPPIPlanner":
+    """The planner of a resolved config over a task's ``model`` and ``cost``."""
+    p = cfg["planner"]
+    return MPPIPlanner(model, cost, horizon=int(p["horizon"]), samples=int(p["samples"]),
+                       temperature=float(p["temperature"]), noise_std=float(p["noise_std"]),
+                       iterations=int(p["iterations"]), generator=generator)
 
 
 class MPPIPlanner:

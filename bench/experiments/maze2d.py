@@ -120,13 +120,13 @@ def resolve_goal_specs(cfg: dict) -> dict[str, dict]:
     return goals
 
 
-def evaluate_all(agent, cfg: dict, episodes: int, local_ref: dict, device) -> dict:
-    agent.policy.eval()
+def evaluate_all(policy, cfg: dict, episodes: int, local_ref: dict, device) -> dict:
+    policy.eval()
     metrics = {}
     for protocol in cfg["eval"]["protocols"]:
-        metrics[protocol] = evaluate.evaluate(agent.policy, cfg["maze"], protocol, episodes, seed=cfg["eval"]["seed"],
+        metrics[protocol] = evaluate.evaluate(policy, cfg["maze"], protocol, episodes, seed=cfg["eval"]["seed"],
                                               local_ref=local_ref, device=device)
-    agent.policy.train()
+    policy.train()
     return metrics
 
 
@@ -156,6 +156,9 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     local_ref = manifest["reference_scores"]["local"]
 
     module, _ = algos.get(cfg["algo"])
+    if getattr(module, "PLANNER", False):
+        del data
+        return run_planner(cfg, module, record_path, name, manifest, started, quiet)
     obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
     agent = module.make_agent(cfg, obs_dim, obs_dim, act_dim, device)
     train = cfg["train"]
@@ -180,14 +183,14 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
         curve, record["resumed_from_step"] = loop.train(
             agent, sampler.sample, steps, label=f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}",
             log_every=int(train["log_every"]), eval_every=int(train["eval_every"]), checkpoint=checkpoint,
-            evaluate=lambda step: _curve_point(evaluate_all(agent, cfg, cfg["eval"]["curve_episodes"], local_ref,
+            evaluate=lambda step: _curve_point(evaluate_all(agent.policy, cfg, cfg["eval"]["curve_episodes"], local_ref,
                                                             device)),
             logger=logger, quiet=quiet)
         record["curve"] = curve
         if not quiet:
             print(f"{label}: evaluating ({', '.join(cfg['eval']['protocols'])}; {cfg['eval']['episodes']} episodes "
                   "each)", file=sys.stderr)
-        record["metrics"] = evaluate_all(agent, cfg, cfg["eval"]["episodes"], local_ref, device)
+        record["metrics"] = evaluate_all(agent.policy, cfg, cfg["eval"]["episodes"], local_ref, device)
         record["curve"].append({"step": steps, **_curve_point(record["metrics"])})
         record["status"] = "ok"
         record["train_steps_done"] = steps
@@ -199,11 +202,53 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     record["wall_time_s"] = time.perf_counter() - started
     if record["status"] == "ok":  # the weights first: the record that names their checksum is the manifest
         record["weights"] = save_weights(agent, cfg, (obs_dim, obs_dim, act_dim), record_path)
-        picture = rollouts_picture(agent, cfg, record_path.with_name(record_path.stem + ".rollouts.png"))
+        picture = rollouts_picture(agent.policy, cfg, record_path.with_name(record_path.stem + ".rollouts.png"))
         record["pictures"] = {"rollouts": picture.name}
     write_record(record_path, record)
     if record["status"] == "ok":
         checkpoint.remove()
+    return record
+
+
+# ------------------------------------------------------------------------------------------------ planners
+def planner_policy(cfg: dict, module):
+    """A planner method (``PLANNER = True`` in its module) as a policy: its model and cost built here from the
+    task (``planner.model`` = ``simulator``: the ground-truth MuJoCo dynamics; ``planner.cost`` by name), the
+    planner itself from the method's ``make_planner``."""
+    from tensordict.nn import TensorDictModule
+
+    from bench.tasks.maze2d import simulator
+
+    p = cfg["planner"]
+    if p.get("model", "simulator") != "simulator":
+        raise ConfigError(f"planner.model={p['model']}: valid: simulator")
+    sim = simulator.PointMazeSimulator(cfg["maze"])
+    generator = torch.Generator().manual_seed(int(cfg["seed"]))
+    planner = module.make_planner(cfg, sim.model_fn, simulator.make_cost(p["cost"], cfg["maze"]), generator)
+    return TensorDictModule(simulator.PlannerPolicy(planner), in_keys=["observation", "goal"], out_keys=["action"])
+
+
+def run_planner(cfg: dict, module, record_path: Path, name: str, manifest: dict, started: float,
+                quiet: bool) -> dict:
+    """A planner's run: nothing to train; every protocol evaluated with the planner acting; the record and its
+    picture (no weights: the model is the simulator)."""
+    policy = planner_policy(cfg, module)
+    if not quiet:
+        print(f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}: planning ({', '.join(cfg['eval']['protocols'])}; "
+              f"{cfg['eval']['episodes']} episodes each)", file=sys.stderr)
+    local_ref = manifest["reference_scores"]["local"]
+    record = {"schema": SCHEMA_VERSION, "status": "ok", "algo": cfg["algo"], "maze": cfg["maze"],
+              "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "config_hash": config_hash(cfg),
+              "dataset": {"name": name, "flat_sha256": manifest["flat_sha256"]}, "curve": [], "failure": None,
+              "versions": package_versions(), "device": loop.device_description(cfg["device"]),
+              "threads": int(cfg["threads"]), "resumed_from_step": 0, "train_steps_done": 0}
+    eval_started = time.perf_counter()
+    record["metrics"] = evaluate_all(policy, cfg, int(cfg["eval"]["episodes"]), local_ref, cfg["device"])
+    record["eval_s"] = time.perf_counter() - eval_started
+    picture = rollouts_picture(policy, cfg, record_path.with_name(record_path.stem + ".rollouts.png"))
+    record["pictures"] = {"rollouts": picture.name}
+    record["wall_time_s"] = time.perf_counter() - started
+    write_record(record_path, record)
     return record
 
 
@@ -226,14 +271,14 @@ def save_weights(agent, cfg: dict, dims: tuple[int, int, int], record_path: str 
 PICTURE_EPISODES = 4  # episodes drawn per protocol
 
 
-def rollouts_picture(agent, cfg: dict, out: str | Path, episodes: int = PICTURE_EPISODES) -> Path:
+def rollouts_picture(policy, cfg: dict, out: str | Path, episodes: int = PICTURE_EPISODES) -> Path:
     """The first ``episodes`` evaluation episodes of every protocol of ``cfg`` (the same tasks and seeds as the
     record's), drawn over the maze as one PNG."""
-    agent.policy.eval()
-    panels = [(protocol.replace("_", "-"), evaluate.paths(agent.policy, cfg["maze"], protocol, episodes,
+    policy.eval()
+    panels = [(protocol.replace("_", "-"), evaluate.paths(policy, cfg["maze"], protocol, episodes,
                                                           seed=cfg["eval"]["seed"], device=cfg["device"]))
               for protocol in cfg["eval"]["protocols"]]
-    agent.policy.train()
+    policy.train()
     title = f"{cfg['algo']} on {cfg['maze']} ({cfg['profile']}, seed {cfg['seed']})"
     return pictures.draw_paths(cfg["maze"], panels, out, title=title)
 
@@ -244,7 +289,7 @@ def draw_rollouts(record_path: str | Path, out: str | Path | None = None,
     record_path = Path(record_path)
     agent, record = load_agent(record_path)
     out = Path(out) if out else record_path.with_name(record_path.stem + ".rollouts.png")
-    return rollouts_picture(agent, record["config"], out, episodes)
+    return rollouts_picture(agent.policy, record["config"], out, episodes)
 
 
 def _rerun_command(record: dict, record_path: Path) -> str:
@@ -292,7 +337,7 @@ def rescore(record_path: str | Path, protocols: list[str] | None = None, episode
     cfg["eval"]["seed"] = int(cfg["eval"]["seed"] if seed is None else seed)
     name = record["dataset"]["name"]
     local_ref = datasets.read_manifest(name, cfg["dataset"]["root"])["reference_scores"]["local"]
-    return evaluate_all(agent, cfg, int(episodes or cfg["eval"]["episodes"]), local_ref, torch.device(device))
+    return evaluate_all(agent.policy, cfg, int(episodes or cfg["eval"]["episodes"]), local_ref, torch.device(device))
 
 
 # ------------------------------------------------------------------------------------------------ backend

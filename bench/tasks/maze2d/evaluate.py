@@ -90,13 +90,17 @@ def _tasks(maze_name: str, protocol: str, episodes: int, seed: int) -> list[Task
 
 def run_episodes(policy, maze: str, tasks: list[Task], seed: int, device="cpu",
                  keep_paths: bool = False) -> dict[str, np.ndarray]:
-    """Roll ``policy`` on every task (batched, ``MAX_BATCH`` at a time); per-episode returns and successes, and with
+    """Roll ``policy`` on every task (batched, ``MAX_BATCH`` at a time; a policy module with ``reset(n)`` is reset
+    before each batch); per-episode returns and successes, and with
     ``keep_paths`` each episode's xy path ``[E, T + 1, 2]`` and goal xy ``[E, 2]`` (for pictures)."""
     out: dict[str, list] = {"returns": [], "successes": [], "paths": [], "goals": []}
     for start in range(0, len(tasks), MAX_BATCH):
         chunk = tasks[start:start + MAX_BATCH]
         env = PointMazeBatchEnv(maze, len(chunk), seed=seed + start, device=device)
         env.set_tasks(chunk)
+        reset = getattr(getattr(policy, "module", policy), "reset", None)
+        if callable(reset):  # a stateful policy (a planner's warm start): new episodes, fresh state
+            reset(len(chunk))
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(env.horizon, policy=policy, break_when_any_done=False)
         reward = rollout.get(("next", "reward")).squeeze(-1)
