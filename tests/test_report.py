@@ -205,7 +205,7 @@ def test_header_problems_failures_and_deviations(populated):
     results, out = populated
     md = out["markdown"].read_text()
     recs = [json.loads(p.read_text()) for p in (results / "runs" / SUITE).rglob("quick-seed*.json")
-            if p.read_text().endswith("}") and json.loads(p.read_text()).get("schema") == 1]
+            if p.read_text().endswith("}") and json.loads(p.read_text()).get("schema") == suites.current_schema()]
     compute = sum(r["wall_time_s"] for r in recs)
     assert f"**total compute**: {compute:.0f} s" in md
     assert "**profile**: `quick` (other profiles on disk: smoke)" in md
@@ -217,7 +217,7 @@ def test_header_problems_failures_and_deviations(populated):
     assert "loss_bc is nan" in md.split("## Failed runs")[1] and "--retry-failed" in md
     problems = md.split("## Records not used")[1]
     assert "crl/medium/quick-seed0.json`: unreadable or partial" in problems
-    assert "crl/large/quick-seed0.json`: schema 0, current is 1" in problems
+    assert f"crl/large/quick-seed0.json`: schema 0, current is {suites.current_schema()}" in problems
     dev = md.split("## Deviations")[1]
     assert "### QRL (`qrl`)" in dev and "> - lambda lr 0.1 instead of 1e-2" in dev
     assert "### GCBC (`gcbc`)" in dev
@@ -272,3 +272,28 @@ def test_evaluation_se_combines_the_runs_episode_errors():
     assert tables.evaluation_se([3.0, 4.0]) == pytest.approx(2.5)
     assert tables.evaluation_se([5.0]) == pytest.approx(5.0)
     assert np.isnan(tables.evaluation_se([]))
+
+
+def test_method_label_says_what_ran_and_the_seed_lookup_still_matches():
+    """A suite method's ``label`` template is filled from its records' config ("MSG (#critic=8)" for quick runs), the
+    Method cell names the seed's row beside it, and the seed's values are still found by the method's display name."""
+    suite = suites.load_suite("qrl_maze2d")
+    msg = next(m for m in suite["methods"] if m["algo"] == "msg")
+    seed = tables.load_seed_table(suite)
+
+    def rec(k, maze="umaze", seed_=0):
+        return {"status": "ok", "algo": "msg", "maze": maze, "seed": seed_, "profile": "quick",
+                "config": {"model": {"num_critics": k}}, "metrics": {"single_goal": {"normalized_d4rl": 50.0}}}
+
+    assert tables.method_label(msg, []) == "MSG (#critic=64)" == msg["display"]
+    assert tables.method_label(msg, [rec(8), rec(8, seed_=1)]) == "MSG (#critic=8)"
+    assert tables.method_label(msg, [rec(64)]) == "MSG (#critic=64)"
+    assert tables.method_label(msg, [rec(8), rec(4, seed_=1)]) == "MSG (#critic=4/8)"
+    table = tables.build_table(suite, [rec(8)], seed)
+    row = table["rows"]["MSG (#critic=64)"]
+    assert row["label"] == "MSG (#critic=8) · seed: MSG (#critic=64)"
+    assert row[("single-goal", "umaze")]["seed"] == (101.10, 26.30)  # the seed's published 64-critic row
+    assert "| MSG (#critic=8) · seed: MSG (#critic=64) |" in tables.table_markdown(suite, table)
+    assert tables.build_table(suite, [rec(64)], seed)["rows"]["MSG (#critic=64)"]["label"] == "MSG (#critic=64)"
+    gcbc = next(m for m in suite["methods"] if m["algo"] == "gcbc")
+    assert tables.method_label(gcbc, [dict(rec(8), algo="gcbc")]) == "GCBC"  # no template: the display name

@@ -82,8 +82,8 @@ def fake_job(cfg: dict, record_path: str) -> dict:
     curve = [{"step": st, "loss_bc": 1.0 / (1 + st),
               **{f"eval/{p}/normalized_d4rl": fake_score(cfg["algo"], cfg["maze"], cfg["seed"], p) * st / 100
                  for p in cfg["eval"]["protocols"]}} for st in (0, 50, 100)]
-    rec = {"schema": 1, "status": status, "algo": cfg["algo"], "maze": cfg["maze"], "profile": cfg["profile"],
-           "seed": cfg["seed"], "config": cfg, "metrics": metrics, "curve": curve, "failure": failure,
+    rec = {"schema": suites.current_schema(), "status": status, "algo": cfg["algo"], "maze": cfg["maze"],
+           "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "metrics": metrics, "curve": curve, "failure": failure,
            "versions": {"torch": torch.__version__}, "device": "cpu", "threads": torch.get_num_threads(),
            "config_hash": "bench.experiments.maze2d's own", "cfg_threads": cfg["threads"],
            "wall_time_s": time.time() - t0 + 1.0}
@@ -221,7 +221,7 @@ def test_sweep_writes_records_and_skips_finished_runs(tmp_path):
     recs = records_on_disk(tmp_path)
     assert len(recs) == 8 and sorted(calls(tmp_path)) == sorted(recs)
     for key, rec in recs.items():
-        assert rec["status"] == "ok" and rec["schema"] == 1
+        assert rec["status"] == "ok" and rec["schema"] == suites.current_schema()
         assert rec["runner"]["config_hash"] == runner.config_hash(rec["config"]) == suites.record_hash(rec)
         assert rec["config_hash"] == "bench.experiments.maze2d's own"       # the job's own key is left alone
         assert rec["runner"]["suite"] == SUITE and rec["runner"]["overrides"] == [f"fake.marker_dir={tmp_path}"]
@@ -305,7 +305,7 @@ def test_schema_mismatch_is_reported_and_not_mixed_in(tmp_path):
     assert "schema 0" in console_text(c)
     kept = list(p.parent.glob(p.name + ".superseded-*"))
     assert len(kept) == 1 and json.loads(kept[0].read_text())["schema"] == 0   # the old record is not lost
-    assert json.loads(p.read_text())["schema"] == 1
+    assert json.loads(p.read_text())["schema"] == suites.current_schema()
 
 
 def test_changed_config_supersedes_old_records(tmp_path):

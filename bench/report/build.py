@@ -19,8 +19,10 @@ Suites laid out otherwise use the same tables through a few optional suite keys:
 that are not mazes, bench.suites.suites.load_suite), ``column_labels`` (column headers), ``group_label`` (a column showing
 each method's ``group``), ``seed_table_layout`` (a seed table with other column names, mapped onto
 setting/maze/method/mean/std by :func:`canonical_seed_table`, each method's row chosen by its ``seed_row``), a
-method's ``module`` (where its "Deviations" docstring section lives) and ``setting_notes`` (a module whose
-"Differences from the paper" docstring section the report quotes).
+method's ``module`` (where its "Deviations" docstring section lives), a method's ``label`` (what the report calls
+it: a template filled from its records' config, e.g. ``"MSG (#critic={model.num_critics})"``; its ``display`` stays the
+name the seed table and the runner use) and ``setting_notes`` (a module whose "Differences from the paper" docstring
+section the report quotes).
 """
 from __future__ import annotations
 

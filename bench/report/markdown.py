@@ -13,7 +13,8 @@ import pandas as pd
 
 from bench.suites import suite as suites
 from bench.report.plots import plot_bars, plot_curves
-from bench.report.tables import BOOTSTRAP_REPS, aggregate_rows, build_table, module_exists, table_markdown
+from bench.report.tables import (BOOTSTRAP_REPS, aggregate_rows, build_table, method_label, module_exists,
+                                 table_markdown)
 
 def _versions(records: list[dict]) -> str:
     seen = defaultdict(Counter)
@@ -86,7 +87,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
     if agg:
         L += [f"| Method | Setting | IQM [95% CI] | Mean [95% CI] | runs | {noun}s |", "|---|---|---|---|---|---|"]
         for a in agg:
-            L.append(f"| {a['method']} | {a['setting']} | {a['iqm'].fmt(2)} | {a['mean'].fmt(2)} | "
+            L.append(f"| {a.get('label', a['method'])} | {a['setting']} | {a['iqm'].fmt(2)} | {a['mean'].fmt(2)} | "
                      f"{a['iqm'].n_runs} | {', '.join(a['mazes'])} |")
     else:
         L.append("No finished runs.")
@@ -154,14 +155,14 @@ def deviations_markdown(suite: dict, records: list[dict]) -> list[str]:
         else:
             text = suites.deviations_section(algo, method.get("module"))
             source = "from the module's current source (not recorded with the runs)"
-        L.append(f"### {method['display']} (`{algo}`)")
+        L.append(f"### {method_label(method, recs)} (`{algo}`)")
         L.append("")
         if text and text in shown:  # methods of one module (the VIP table's five VIP-encoder rows): quote it once
             any_section = True
             L += [f"Same section as {shown[text]} above ({source}).", ""]
             continue
         if text:
-            shown[text] = method["display"]
+            shown[text] = method_label(method, recs)
             any_section = True
             L += [f"*{source}*", ""]
             if re.search(r"^=+( +=+)+\s*$", text, flags=re.M):  # a reST table: keep its layout verbatim

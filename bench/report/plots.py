@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.report.tables import seed_average
+from bench.report.tables import method_label, seed_average
 
 def _plt():
     import matplotlib
@@ -46,7 +46,7 @@ def plot_curves(suite: dict, records: list[dict], out_dir: Path, profile: str) -
                 steps = np.array(sorted(points))
                 mu = np.array([np.mean(points[k]) for k in steps])
                 sd = np.array([np.std(points[k]) for k in steps])
-                ax.plot(steps, mu, marker="o", ms=3, label=method["display"], color=color)
+                ax.plot(steps, mu, marker="o", ms=3, label=method_label(method, records), color=color)
                 ax.fill_between(steps, mu - sd, mu + sd, alpha=0.2, color=color)
                 any_line = True
             ax.set_title(f"{maze} — {s.get('label', s['name'])}")
@@ -81,7 +81,7 @@ def plot_bars(suite: dict, agg: list[dict], seed: pd.DataFrame | None, out_dir: 
         if sx:
             ax.scatter(sx, [seed_avgs[i] for i in sx], color="tab:red", marker="D", zorder=3,
                        label="seed: average over mazes")
-        ax.set_xticks(x, [a["method"] for a in rows], rotation=30, ha="right", fontsize=8)
+        ax.set_xticks(x, [a.get("label", a["method"]) for a in rows], rotation=30, ha="right", fontsize=8)
         ax.set_title(s.get("label", s["name"]))
         ax.set_ylabel(suite.get("metric_label", suite.get("metric")))
         ax.grid(axis="y", alpha=0.3)

@@ -5,16 +5,18 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from bench.core.config import PROFILES
 from bench.suites import suite as suites
 from bench.report import stats
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
-PROFILE_ORDER = ("paper", "quick", "smoke")
+PROFILE_ORDER = PROFILES  # the report's order of profiles: bench.core.config's (largest budget first)
 BOOTSTRAP_REPS = 5000
 
 
@@ -160,6 +162,42 @@ def scores(records: list[dict], algo: str, maze: str, protocol: str, metric: str
     return out
 
 
+_LABEL_FIELD = re.compile(r"\{([A-Za-z0-9_.]+)\}")
+
+
+def _config_value(cfg: dict, dotted: str):
+    node = cfg
+    for key in dotted.split("."):
+        if not isinstance(node, dict) or key not in node:
+            return None
+        node = node[key]
+    return node
+
+
+def method_label(method: dict, records: list[dict]) -> str:
+    """What the report calls a suite method: its ``label`` template with each ``{dotted.config.key}`` filled from the
+    config of its records (e.g. ``"MSG (#critic={model.num_critics})"`` → "MSG (#critic=8)" for quick runs;
+    several values among the runs are joined with "/"), else its ``display`` (the seed table's name for it): also
+    when it has no records, or a record lacks one of the keys."""
+    template = method.get("label")
+    recs = [r for r in records if r.get("algo") == method.get("algo") and isinstance(r.get("config"), dict)]
+    if not template or not recs:
+        return method["display"]
+    fields = {}
+    for dotted in _LABEL_FIELD.findall(template):
+        values = [_config_value(r["config"], dotted) for r in recs]
+        if any(v is None for v in values):
+            return method["display"]
+        fields[dotted] = "/".join(sorted({str(v) for v in values}, key=lambda v: (len(v), v)))
+    return _LABEL_FIELD.sub(lambda match: fields[match.group(1)], template)
+
+
+def row_label(method: dict, records: list[dict]) -> str:
+    """The table's Method cell: the label, with the seed's name beside it when they differ."""
+    label = method_label(method, records)
+    return label if label == method["display"] else f"{label} · seed: {method['display']}"
+
+
 def build_table(suite: dict, records: list[dict], seed: pd.DataFrame | None) -> dict:
     """The main table as data: ``rows[method] = {column: cell}``; columns = (setting, maze) and (setting, "avg")."""
     metric = suite.get("metric", "normalized_d4rl")
@@ -176,7 +214,7 @@ def build_table(suite: dict, records: list[dict], seed: pd.DataFrame | None) -> 
             status = "no runs"
         else:
             status = "ok"
-        row = {"status": status}
+        row = {"status": status, "label": row_label(method, records)}
         for s in suite["settings"]:
             maze_means = []
             for maze in mazes:
@@ -260,7 +298,8 @@ def table_markdown(suite: dict, table: dict) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, row in table["rows"].items():
         cells = [render_cell(row[col], name in table["best"].get(col, ())) for col in table["columns"]]
-        lines.append("| " + " | ".join([name] + ([groups[name]] if len(lead) > 1 else []) + cells) + " |")
+        lines.append("| " + " | ".join([row.get("label", name)] + ([groups[name]] if len(lead) > 1 else []) + cells)
+                     + " |")
     return "\n".join(lines)
 
 
@@ -278,7 +317,7 @@ def aggregate_rows(suite: dict, records: list[dict], reps: int = BOOTSTRAP_REPS)
             per_maze = [scores(records, algo, maze, s["protocol"], metric) for maze in suite["mazes"]]
             if not any(per_maze):
                 continue
-            out.append({"method": method["display"], "setting": s["name"],
+            out.append({"method": method["display"], "label": method_label(method, records), "setting": s["name"],
                         "iqm": stats.stratified_bootstrap_ci(per_maze, stats.iqm, reps=reps),
                         "mean": stats.stratified_bootstrap_ci(per_maze, stats.mean, reps=reps),
                         "mazes": [m for m, v in zip(suite["mazes"], per_maze) if v]})

@@ -26,9 +26,9 @@ import textwrap
 from pathlib import Path
 from typing import Iterable
 
+from bench.core.config import PROFILES  # noqa: F401  (the one list of profile names; re-exported for callers)
 from bench.core.records import SCHEMA_VERSION, config_hash, read_record
 
-PROFILES = ("paper", "quick", "smoke")
 SUITES_DIR = Path(__file__).resolve().parent
 CLI = "python -m bench"  # bench/__main__.py -> bench.cli.main
 
@@ -52,7 +52,10 @@ def load_suite(name: str) -> dict:
         raise UsageError(f"unknown suite {name!r}; valid: {', '.join(available_suites())}")
     suite = json.loads(path.read_text())
     suite.setdefault("name", name)
-    suite.setdefault("profiles", list(PROFILES))
+    suite.setdefault("profiles", list(PROFILES))  # a suite may run a subset of bench.core.config.PROFILES
+    unknown = [p for p in suite["profiles"] if p not in PROFILES]
+    if unknown:
+        raise UsageError(f"suite {name}: unknown profile(s) {unknown}; valid: {', '.join(PROFILES)}")
     if "tasks" in suite:  # the columns of a task suite play the role of the mazes (RunSpec.maze, record folders)
         suite.setdefault("mazes", list(suite["tasks"]))
         suite.setdefault("column_noun", "task")
