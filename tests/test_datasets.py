@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from bench.core.artifacts import ArtifactError
 from bench.tasks.maze2d import datasets
 from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, get_maze
 
@@ -95,7 +96,8 @@ def test_corrupt_file_is_refused(tmp_path):
     raw = bytearray(path.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     path.write_bytes(bytes(raw))
-    with pytest.raises(datasets.DatasetError, match="does not match its manifest checksum"):
+    with pytest.raises(ArtifactError, match=r"does not match its manifest.*rebuild it with: python -m bench build "
+                                            r"--maze umaze --size 2k --seed 0 --force"):
         datasets.load(name, root=tmp_path)
 
 
@@ -110,7 +112,7 @@ def test_tampered_cache_is_rebuilt_from_the_verified_file(tmp_path):
 
 
 def test_missing_dataset_names_the_build_command(tmp_path):
-    with pytest.raises(datasets.DatasetError, match="python -m bench build --maze large --size 1M --seed 0"):
+    with pytest.raises(ArtifactError, match="not built.*python -m bench build --maze large --size 1M --seed 0"):
         datasets.load("pointmaze-large-1M-s0", root=tmp_path)
 
 

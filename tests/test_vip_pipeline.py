@@ -1,16 +1,20 @@
-"""The VIP-table pipeline: Fetch demo sets + pre-training corpus (bench/vip_data.py), one run (bench/vip_train.py)."""
+"""The VIP-table pipeline: Fetch demo sets + pre-training corpus (bench/tasks/fetch/data.py), one run
+(bench/experiments/vip.py), and their artefacts: tampered, killed and unbuilt sets, the verified encoder cache."""
 from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from bench.tasks.fetch import data as vip_data
-from bench.experiments import vip as vip_train
+from bench.core import artifacts
+from bench.core.artifacts import ArtifactError
 from bench.core.records import read_record
+from bench.experiments import vip as vip_train
+from bench.tasks.fetch import data as vip_data
 
 torch.set_num_threads(1)
 
@@ -54,11 +58,85 @@ def test_tampered_or_missing_data_is_refused(smoke_root, tmp_path):
     raw = bytearray(frames_file.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     frames_file.write_bytes(bytes(raw))
-    with pytest.raises(vip_data.VIPDataError, match=r"frames.*sha256.*python -m bench.tasks.fetch.data build --what demos "
-                                                    r"--tasks reach --profile smoke --seed 0"):
+    with pytest.raises(ArtifactError, match=r"frames.*sha256.*python -m bench.tasks.fetch.data build --what demos "
+                                            r"--tasks reach --profile smoke --seed 0"):
         vip_data.load_demos("reach", "smoke", root=tmp_path)
-    with pytest.raises(vip_data.VIPDataError, match="not built.*python -m bench.tasks.fetch.data build --what corpus"):
+    with pytest.raises(ArtifactError, match="not built.*python -m bench.tasks.fetch.data build --what corpus"):
         vip_data.load_corpus("smoke", seed=3, root=tmp_path)
+    corpus_file = next(p for p in (tmp_path / "vip" / vip_data.corpus_name("smoke")).rglob("frames*") if p.is_file())
+    _flip(corpus_file)
+    with pytest.raises(ArtifactError, match=r"array 'frames'.*does not match its manifest.*python -m "
+                                            r"bench.tasks.fetch.data build --what corpus --profile smoke --seed 0"):
+        vip_data.load_corpus("smoke", root=tmp_path)
+
+
+def _flip(path) -> None:
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+def _copy(smoke_root, root):
+    shutil.copytree(smoke_root / "vip", root / "vip", ignore=shutil.ignore_patterns("encoders"))
+    shutil.copytree(smoke_root / "manifests", root / "manifests")
+
+
+def test_killed_or_unbuilt_sets_are_rebuilt_by_ensure(smoke_root, tmp_path, capsys, monkeypatch):
+    """A set whose build was killed before its manifest (data, no manifest), one whose committed manifest is there
+    without its data (a fresh clone), and one whose publish was interrupted are not "built"; ensure rebuilds exactly
+    those, saying so, and they equal a clean build. (SIGKILL at random write steps: tests/test_artifacts.py.)"""
+    _copy(smoke_root, tmp_path)
+    reach, corpus = vip_data.demo_name("reach", "smoke"), vip_data.corpus_name("smoke")
+    vip_data.manifest_path(reach, tmp_path).unlink()
+    shutil.rmtree(vip_data.data_dir(corpus, tmp_path))
+    assert vip_data.state(reach, tmp_path) == vip_data.state(corpus, tmp_path) == "incomplete"
+    with pytest.raises(ArtifactError, match=r"incomplete.*build it with: python -m bench.tasks.fetch.data build "
+                                            r"--what demos --tasks reach"):
+        vip_data.load_demos("reach", "smoke", root=tmp_path)
+    slide_files = {p: p.stat().st_mtime_ns for p in vip_data.data_dir(vip_data.demo_name("slide", "smoke"),
+                                                                          tmp_path).rglob("*")}
+    vip_data.ensure("smoke", root=tmp_path, tasks=SMOKE_TASKS)
+    err = capsys.readouterr().err
+    assert f"{reach} is incomplete" in err and f"{corpus} is not built here" in err and "slide" not in err
+    assert {p: p.stat().st_mtime_ns for p in slide_files} == slide_files  # a built set is left alone
+    assert _checksums(tmp_path) == _checksums(smoke_root)
+    for task in SMOKE_TASKS:
+        assert (vip_data.load_demos(task, "smoke", root=tmp_path)[0] ==
+                vip_data.load_demos(task, "smoke", root=smoke_root)[0]).all()
+    # a rebuild stopped between the old manifest's removal and the new data's install
+    monkeypatch.setattr(artifacts, "install", lambda src, dst: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):
+        vip_data.build_demos("reach", "smoke", root=tmp_path, quiet=True)
+    monkeypatch.undo()
+    assert vip_data.state(reach, tmp_path) == "incomplete"
+    assert not [p for p in (tmp_path / "vip").iterdir() if p.name.startswith(".")]  # its scratch is gone
+    vip_data.ensure("smoke", root=tmp_path, tasks=("reach",))
+    assert vip_data.state(reach, tmp_path) == "built" and _checksums(tmp_path) == _checksums(smoke_root)
+
+
+def test_tampered_cached_encoder_is_discarded_and_retrained(smoke_root, tmp_path, capsys):
+    """The encoder cache is verified before unpickling; a damaged or half-written entry is a cache miss (one warning
+    line, trained again, the same weights), not an error: it is rebuilt from its key alone."""
+    cfg = vip_train.resolve("vip_rwr", "reach", "smoke", 0, [f"data.root={smoke_root}", f"cache.dir={tmp_path}",
+                                                             "repr.steps=5", "repr.batch_size=4"])
+    torch.manual_seed(0)  # pretrain builds its encoder before it seeds (as a fresh run's process would be)
+    first, info, _ = vip_train.pretrain(cfg)
+    path = Path(info["path"])
+    sidecar = path.with_suffix(".json")
+    assert not info["cached"] and json.loads(sidecar.read_text())["sha256"] == artifacts.sha256_file(path)
+    assert vip_train.pretrain(cfg)[1]["cached"]
+    capsys.readouterr()
+    _flip(path)
+    torch.manual_seed(0)
+    again, info, _ = vip_train.pretrain(cfg)
+    err = capsys.readouterr().err
+    assert not info["cached"] and "does not match its manifest" in err and "training it again" in err
+    assert len(err.strip().splitlines()) == 1
+    assert all(torch.equal(a, b) for a, b in zip(first.state_dict().values(), again.state_dict().values()))
+    assert json.loads(sidecar.read_text())["sha256"] == artifacts.sha256_file(path)
+    sidecar.unlink()  # a cache written but killed before its manifest
+    assert not vip_train.pretrain(cfg)[1]["cached"] and "incomplete" in capsys.readouterr().err
+    assert vip_train.pretrain(cfg)[1]["cached"]
 
 
 def test_corpus_is_disjoint_from_demos(smoke_root, tmp_path):
@@ -81,7 +159,7 @@ def test_corpus_is_disjoint_from_demos(smoke_root, tmp_path):
     m = json.loads(path.read_text())
     m["episode_seeds"]["success"].append(int(corpus["episode_seed"][0]))
     path.write_text(json.dumps(m))
-    with pytest.raises(vip_data.VIPDataError, match="disjoint"):
+    with pytest.raises(ArtifactError, match="disjoint"):
         vip_data.load_corpus("smoke", root=tmp_path)
 
 
@@ -184,7 +262,7 @@ def test_run_without_data_writes_a_failed_record(tmp_path):
     record = read_record(tmp_path / "r.json")
     assert record == json.loads(json.dumps(returned, default=str))  # the job returns what it wrote (the runner stamps it)
     assert record["status"] == "failed" and record["failure"]["phase"] == "data"
-    assert "VIPDataError" in record["failure"]["reason"]
+    assert "ArtifactError" in record["failure"]["reason"]
     assert "python -m bench.tasks.fetch.data build" in record["failure"]["reason"]
 
 

@@ -4,8 +4,12 @@ An artefact is one or more files plus a JSON **manifest** that names what they a
 SHA-256 checksums. The rules, the same for every kind:
 
 - **written durably and last**: the files first, each with :func:`bench.core.records.atomic_write` (temporary file,
-  fsync, rename), then the manifest; a manifest on disk therefore means a finished artefact, and a build killed
-  half-way leaves files without a manifest, which :func:`state` reports as ``"incomplete"`` (never "built");
+  fsync, rename) or built whole in a :func:`scratch_dir` and :func:`install`-ed over the old (fsynced, renamed),
+  then the manifest (:func:`publish` does the three steps, removing the old manifest first); a manifest on disk
+  therefore means a finished artefact, and a build killed half-way leaves files without a manifest, which
+  :func:`state` reports as ``"incomplete"`` (never "built"). A manifest may also be committed to git ahead of its
+  data (a fresh clone): then the data is missing and the state is ``"incomplete"`` too (:func:`describe` says
+  which); a build makes it whole;
 - **verified on load**: :func:`load_torch` / :func:`verify` compare checksums before anything is trusted, and a
   mismatch is an :class:`ArtifactError` naming the file, the expected and found checksums and the command that
   rebuilds it;
@@ -13,11 +17,16 @@ SHA-256 checksums. The rules, the same for every kind:
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import re
+import shutil
+import sys
+import time
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 from bench.core.records import atomic_write
 
@@ -95,3 +104,138 @@ def load_torch(path: str | os.PathLike, sha256: str | None, what: str, rebuild: 
         raise ArtifactError(f"{what} is missing ({path}); produce it with: {rebuild}")
     verify(what, sha256_file(path), sha256, rebuild, path)
     return torch.load(path, weights_only=False, map_location="cpu")
+
+
+# ------------------------------------------------------------------------------------------------- build state
+def describe(manifest_path: str | os.PathLike, files: Iterable[str | os.PathLike]) -> str:
+    """What :func:`state` found, as a phrase that follows the artefact's name in a message ("dataset X is …")."""
+    manifest_path, files = Path(manifest_path), [Path(f) for f in files]
+    present = [f for f in files if f.exists()]
+    absent = [f for f in files if not f.exists()]
+    if manifest_path.exists():
+        if not absent:
+            return "is built"
+        return f"is not built here (its manifest {manifest_path} is, but not {absent[0]})"
+    if present:
+        return f"is incomplete ({present[0]} is there without its manifest {manifest_path}: a build was interrupted)"
+    return f"is not built (no manifest at {manifest_path})"
+
+
+def require(what: str, manifest_path: str | os.PathLike, files: Iterable[str | os.PathLike], rebuild: str) -> dict:
+    """The manifest of a built artefact; a missing or incomplete one is an :class:`ArtifactError` naming
+    ``rebuild``. (The files' checksums are the caller's to :func:`verify`.)"""
+    files = list(files)
+    if state(manifest_path, files) != "built":
+        raise ArtifactError(f"{what} {describe(manifest_path, files)}; build it with: {rebuild}")
+    return read_manifest(manifest_path, what, rebuild)
+
+
+# ------------------------------------------------------------------------------------------------- durable moves
+def _fsync_folder(path: Path) -> None:
+    try:
+        folder = os.open(path, os.O_RDONLY)
+    except OSError:  # a folder that cannot be opened (some filesystems): renames are still atomic
+        return
+    try:
+        os.fsync(folder)
+    except OSError:
+        pass
+    finally:
+        os.close(folder)
+
+
+def fsync_tree(path: str | os.PathLike) -> None:
+    """fsync a file, or every file and folder under a directory (memmap files included), so that a rename that
+    publishes them cannot land before their contents."""
+    path = Path(path)
+    if path.is_file():
+        with open(path, "rb") as handle:
+            os.fsync(handle.fileno())
+        return
+    for folder, _, names in os.walk(path):
+        for name in names:
+            with open(os.path.join(folder, name), "rb") as handle:
+                os.fsync(handle.fileno())
+        _fsync_folder(Path(folder))
+
+
+def discard(path: str | os.PathLike) -> None:
+    """Remove a file (if there) and make the removal durable."""
+    path = Path(path)
+    if path.exists():
+        path.unlink()
+        _fsync_folder(path.parent)
+
+
+def _sibling(path: Path, kind: str) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.{kind}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _sweep(path: Path) -> None:
+    """Remove the scratch and set-aside siblings of ``path`` that processes no longer running left behind."""
+    pattern = re.compile(rf"^\.{re.escape(path.name)}\.(\d+)\.\d+\.(scratch|old)$")
+    if not path.parent.is_dir():
+        return
+    for sibling in path.parent.iterdir():
+        match = pattern.match(sibling.name)
+        if match and not _alive(int(match.group(1))):
+            shutil.rmtree(sibling, ignore_errors=True) if sibling.is_dir() else sibling.unlink(missing_ok=True)
+
+
+def install(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Durably move a finished file or directory ``src`` over ``dst`` (same filesystem): its contents are fsynced
+    first, an old ``dst`` is set aside and removed only once ``src`` is in place, so ``dst`` is at any moment
+    either the old whole thing, absent, or the new whole thing — never a mixture or a half-written file."""
+    src, dst = Path(src), Path(dst)
+    fsync_tree(src)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    old = None
+    if dst.is_dir() and src.is_dir():
+        old = _sibling(dst, "old")
+        os.rename(dst, old)
+    os.replace(src, dst)
+    _fsync_folder(dst.parent)
+    if src.parent != dst.parent:
+        _fsync_folder(src.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def scratch_dir(beside: str | os.PathLike) -> Iterator[Path]:
+    """A fresh empty directory beside ``beside`` (hidden, same filesystem, so :func:`install` can rename what is
+    built in it into place), removed on exit whatever happens. Scratch left by killed processes is removed first."""
+    beside = Path(beside)
+    beside.parent.mkdir(parents=True, exist_ok=True)
+    _sweep(beside)
+    scratch = _sibling(beside, "scratch")
+    scratch.mkdir()
+    try:
+        yield scratch
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def publish(manifest_path: str | os.PathLike, manifest: dict, moves: dict) -> None:
+    """Make a finished build the artefact, in the order that keeps :func:`state` honest: the old manifest goes
+    first (from here a kill leaves files without a manifest: ``"incomplete"``), then each finished ``src`` of
+    ``moves`` (``{src: dst}``) is :func:`install`-ed over its ``dst``, then the new manifest is written, last."""
+    discard(manifest_path)
+    for src, dst in moves.items():
+        install(src, dst)
+    write_manifest(manifest_path, manifest)
+
+
+def note(message: str) -> None:
+    """One line to stderr: what an ``ensure`` is about to (re)build, or a cache discarded as damaged."""
+    print(message, file=sys.stderr, flush=True)

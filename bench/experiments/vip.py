@@ -83,10 +83,10 @@ from torch import nn
 
 from algos import r3m as r3m_mod
 from algos import vip as vip_mod
-from bench.core import loop
+from bench.core import artifacts, loop
 from bench.core.agent import Agent
 from bench.core.config import apply_override
-from bench.core.records import SCHEMA_VERSION, atomic_write, config_hash, package_versions, write_record
+from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, write_record
 from bench.tasks.fetch import data as vip_data
 from bench.tasks.fetch import envs as fetch
 from bench.tasks.maze2d.datasets import dataset_root
@@ -208,12 +208,20 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
                                      "version": 1}, sort_keys=True).encode()).hexdigest()[:16]
     where = cfg["task"] if r["source"] == "demos" else "corpus"
     path = _cache_dir(cfg) / f"{r['kind']}-{where}-{key}.pt"
+    sidecar = path.with_suffix(".json")  # the cache's manifest (the .pt's sha256), written after the .pt
     with _cache_lock(path):  # runs side by side that need this encoder: one trains it, the others load it
-        if path.exists():
-            state = torch.load(path, weights_only=False)
-            encoder.load_state_dict(state["encoder"])
-            return encoder, {"cached": True, "path": str(path), "train_s": state["train_s"], "sources": sources}, \
-                state["curve"]
+        if artifacts.state(sidecar, [path]) != "missing":
+            what, redo = f"cached {r['kind']} encoder {path.name}", "delete it; a run that needs it trains it again"
+            try:  # verified before unpickling; a damaged or half-written cache is discarded and trained again
+                state = artifacts.load_torch(path, artifacts.require(what, sidecar, [path], redo).get("sha256"),
+                                             what, redo)
+                encoder.load_state_dict(state["encoder"])
+                return encoder, {"cached": True, "path": str(path), "train_s": state["train_s"],
+                                 "sources": sources}, state["curve"]
+            except artifacts.ArtifactError as error:
+                artifacts.note(f"warning: {error.args[0].split('; ')[0]}: discarding it and training it again")
+                artifacts.discard(sidecar)
+                artifacts.discard(path)
         generator = _seeded_generator(int(cfg["seed"]) * 1000 + 1)
         common = {"num_negatives": int(r["num_negatives"]), "l1_weight": float(r["l1_weight"]),
                   "l2_weight": float(r["l2_weight"]), "crop_scale": r["crop_scale"], "generator": generator}
@@ -234,7 +242,8 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
         train_s = time.perf_counter() - started
         state = {"encoder": encoder.state_dict(), "curve": curve, "train_s": train_s, "repr": body,
                  "sources": sources, "seed": cfg["seed"]}
-        atomic_write(path, lambda handle: torch.save(state, handle), binary=True)
+        artifacts.write_manifest(sidecar, {"sha256": artifacts.save_torch(path, state), "kind": r["kind"],
+                                           "key": key, "sources": sources, "seed": cfg["seed"]})
         checkpoint.remove()
         return encoder, {"cached": False, "path": str(path), "train_s": train_s, "sources": sources}, curve
 

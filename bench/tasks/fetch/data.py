@@ -23,8 +23,11 @@ the demo sets it can find. No actions, proprioception or success flags are store
 
 **Format.** Each set is a TensorDict saved as a memmap directory ``<root>/vip/<name>/`` plus a manifest
 ``<root>/manifests/<name>.json`` (recipe, profile, seeds, counts, per-array sha256, build time). ``<root>`` is
-``$GCRL_DATASETS`` or ``datasets/`` (as for the maze datasets). Loading recomputes every array's sha256 and refuses
-a mismatch, naming the rebuild command. Keys (N episodes, T = 50 steps, frames CHW uint8 at 64 px):
+``$GCRL_DATASETS`` or ``datasets/`` (as for the maze datasets). The artefact rules of :mod:`bench.core.artifacts`:
+the memmap directory is built in a scratch directory, fsynced and renamed into place, and the manifest is written
+last, so a killed build is never taken as built (:func:`state`: ``"incomplete"``, which :func:`ensure` rebuilds, as
+it does a set whose committed manifest is there without its data). Loading recomputes every array's sha256 and
+refuses a mismatch, naming the rebuild command. Keys (N episodes, T = 50 steps, frames CHW uint8 at 64 px):
 
 | key | demos | corpus | shape / dtype |
 |---|---|---|---|
@@ -43,10 +46,6 @@ Build: ``python -m bench.tasks.fetch.data build --profile quick --seed 0`` (``--
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
-import os
-import shutil
 import time
 from pathlib import Path
 
@@ -54,6 +53,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from bench.core import artifacts
+from bench.core.artifacts import ArtifactError
 from bench.tasks.fetch import envs as fetch
 from bench.tasks.maze2d.datasets import dataset_root
 
@@ -99,10 +100,6 @@ PROFILES = {
 ARRAY_KEYS_DEMOS = ("frames", "task_id", "kind", "episode_seed", "length", "proprio", "action", "is_success",
                     "success")
 ARRAY_KEYS_CORPUS = ("frames", "task_id", "kind", "episode_seed", "length")
-
-
-class VIPDataError(RuntimeError):
-    """A VIP data set is missing, corrupt, or does not match its manifest."""
 
 
 def check_task(task: str) -> str:
@@ -229,13 +226,13 @@ def screen_demo_seeds(task: str, profile: str, data_seed: int = 0) -> dict[str, 
         env.close()
     for kind, n in counts.items():
         if len(chosen[kind]) < n:
-            raise VIPDataError(f"{task}: found only {len(chosen[kind])} {kind} episodes of {n} in {MAX_SCREEN} "
+            raise ArtifactError(f"{task}: found only {len(chosen[kind])} {kind} episodes of {n} in {MAX_SCREEN} "
                                f"screened; the expert or the task goal changed")
     return chosen
 
 
 def _sha256(t: torch.Tensor) -> str:
-    return hashlib.sha256(t.contiguous().numpy().tobytes()).hexdigest()
+    return artifacts.sha256_bytes(t.contiguous().numpy().tobytes())
 
 
 def _progress(quiet: bool):
@@ -256,16 +253,9 @@ def _save(name: str, data: TensorDict, manifest: dict, root) -> dict:
     manifest["episodes"] = int(data.batch_size[0])
     manifest["frames_total"] = int(data["length"].sum())
     target = data_dir(name, root)
-    tmp = target.with_name(target.name + f".tmp{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    data.memmap(tmp)
-    shutil.rmtree(target, ignore_errors=True)
-    os.replace(tmp, target)
-    path = manifest_path(name, root)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp_manifest = path.with_suffix(f".json.tmp{os.getpid()}")
-    tmp_manifest.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp_manifest, path)
+    with artifacts.scratch_dir(target) as scratch:  # memmap whole, fsync, rename into place; the manifest last
+        data.memmap(scratch / name)
+        artifacts.publish(manifest_path(name, root), manifest, {scratch / name: target})
     return manifest
 
 
@@ -284,7 +274,7 @@ def build_demos(task: str, profile: str = "quick", seed: int = 0, root=None, qui
                 out = fetch.rollout(task, 1, seed=s, noise=DEMO_NOISE, render=True, env=env,
                                     decoy_goal=kind == "decoy_failure")
                 if bool(out["success"][0]) != (kind == "success"):
-                    raise VIPDataError(f"{task}: episode seed {s} re-rolled with rendering gave success="
+                    raise ArtifactError(f"{task}: episode seed {s} re-rolled with rendering gave success="
                                        f"{bool(out['success'][0])}, screened as {kind}: rollouts are not "
                                        f"reproducible")
                 parts.append((kind, s, out))
@@ -393,21 +383,23 @@ def build_command(name: str) -> str:
     return f"python -m bench.tasks.fetch.data build --what demos --tasks {task} --profile {profile} --seed {seed}"
 
 
+def state(name: str, root=None) -> str:
+    """``"built"`` / ``"incomplete"`` / ``"missing"`` (:func:`bench.core.artifacts.state`; checksums not read)."""
+    return artifacts.state(manifest_path(name, root), [data_dir(name, root)])
+
+
 def _load(name: str, keys, root=None) -> tuple[TensorDict, dict]:
     path, target = manifest_path(name, root), data_dir(name, root)
-    if not path.exists() or not target.exists():
-        raise VIPDataError(f"VIP data set {name} is not built under {dataset_root(root)}; build it with: "
-                           f"{build_command(name)}")
-    manifest = json.loads(path.read_text())
+    what, rebuild = f"VIP data set {name}", build_command(name)
+    manifest = artifacts.require(what, path, [target], rebuild)
     try:
         data = TensorDict.load_memmap(target)
     except Exception as exc:  # noqa: BLE001 - an unreadable directory is a corrupt data set
-        raise VIPDataError(f"VIP data set {name} at {target} is unreadable ({exc}); rebuild it with: "
-                           f"{build_command(name)}") from exc
-    bad = [k for k in keys if k not in data.keys() or _sha256(data[k]) != manifest["sha256"].get(k)]
-    if bad:
-        raise VIPDataError(f"VIP data set {name}: {', '.join(bad)} do(es) not match the manifest's sha256 "
-                           f"({path}); the data is corrupt or was edited. Rebuild it with: {build_command(name)}")
+        raise ArtifactError(f"{what} at {target} is unreadable ({exc}); rebuild it with: {rebuild}") from exc
+    expected = manifest.get("sha256", {})
+    for key in keys:
+        found = _sha256(data[key]) if key in data.keys() else "absent"
+        artifacts.verify(f"{what}: array {key!r}", found, expected.get(key), rebuild, target)
     return data.clone(), manifest  # clone: in memory, detached from the memmap files
 
 
@@ -425,23 +417,27 @@ def load_corpus(profile: str = "quick", seed: int = 0, root=None, check_disjoint
         for task in TASK_NAMES:
             path = manifest_path(demo_name(task, profile, seed), root)
             if path.exists():
-                demo_manifest = json.loads(path.read_text())
+                demo_manifest = artifacts.read_manifest(path, f"VIP data set {path.stem}", build_command(path.stem))
                 tid = TASK_NAMES.index(task)
                 shared = {s for v in demo_manifest["episode_seeds"].values() for s in v} & \
                     {s for t, s in corpus_keys if t == tid}
                 if shared:
-                    raise VIPDataError(f"corpus {manifest['name']} shares episode seeds {sorted(shared)[:5]} with "
+                    raise ArtifactError(f"corpus {manifest['name']} shares episode seeds {sorted(shared)[:5]} with "
                                        f"the {task} demos: the corpus must be disjoint from the demos")
     return data, manifest
 
 
 def ensure(profile: str, seed: int = 0, root=None, tasks=TASK_NAMES, quiet: bool = True) -> None:
-    """Build whatever of the demo sets of ``tasks`` and the corpus is not on disk yet."""
-    for task in tasks:
-        if not manifest_path(demo_name(task, profile, seed), root).exists():
-            build_demos(task, profile, seed, root, quiet)
-    if not manifest_path(corpus_name(profile, seed), root).exists():
-        build_corpus(profile, seed, root, quiet)
+    """Build whichever demo sets of ``tasks`` and corpus is not built (:func:`state`): missing, or incomplete (a
+    killed build, or a committed manifest without its data), saying so on one line each."""
+    plan = [(demo_name(task, profile, seed), lambda task=task: build_demos(task, profile, seed, root, quiet))
+            for task in tasks]
+    plan.append((corpus_name(profile, seed), lambda: build_corpus(profile, seed, root, quiet)))
+    for name, build in plan:
+        files = [data_dir(name, root)]
+        if artifacts.state(manifest_path(name, root), files) != "built":
+            artifacts.note(f"VIP data set {name} {artifacts.describe(manifest_path(name, root), files)}: building it")
+            build()
 
 
 def main(argv=None) -> None:

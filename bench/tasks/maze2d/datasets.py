@@ -9,12 +9,17 @@ maze's horizon without reaching it; episodes are split at every goal change.
 Layout under the datasets root (``MINARI_DATASETS_PATH`` points here when Minari is called):
 ``gcrl/<name>-v0/`` (the Minari dataset), ``manifests/<name>.json`` (kept in git: recipe, seed, size, checksums,
 reference scores), ``cache/<name>/`` (the flat TensorDict as memmap, made on first load).
+
+Artefact rules (:mod:`bench.core.artifacts`): Minari writes into a scratch root; the finished dataset directory is
+fsynced and renamed into place, then the manifest is written, last. :func:`state` is ``"built"`` only when both
+are there; a dataset without its manifest (a killed build) or a manifest without its dataset (a fresh clone: the
+manifests are committed) is ``"incomplete"``, which :func:`ensure` and ``bench build`` rebuild. :func:`load`
+verifies the file's and the flat arrays' sha256 and refuses a mismatch, naming the command that rebuilds it.
 """
 from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import os
 import shutil
 import time
@@ -24,6 +29,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from bench.core import artifacts
+from bench.core.artifacts import ArtifactError
 from bench.tasks.maze2d import evaluate
 from bench.tasks.maze2d.envs import make_env
 from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, WaypointController, get_maze
@@ -32,7 +39,7 @@ NAMESPACE = "gcrl"
 RECIPE = "d4rl-maze2d-noisy"
 RECIPE_VERSION = 1
 ACTION_NOISE_STD = 0.5
-DEFAULT_ROOT = Path(__file__).resolve().parent.parent / "datasets"
+DEFAULT_ROOT = Path(__file__).resolve().parents[3] / "datasets"  # <repo>/datasets
 
 # Transitions per maze for each profile: paper = D4RL's sizes.
 PROFILE_SIZES = {
@@ -43,10 +50,6 @@ PROFILE_SIZES = {
 
 FLAT_KEYS = ("observation", "action", ("next", "observation"), ("next", "done"), "episode", "step", "episode_end",
              "desired_goal")
-
-
-class DatasetError(RuntimeError):
-    """A dataset is missing, corrupt, or does not match its manifest."""
 
 
 def size_tag(size: int) -> str:
@@ -164,14 +167,6 @@ def flat_checksum(data: TensorDict) -> str:
     return digest.hexdigest()
 
 
-def file_checksum(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _episode_buffers(stream: dict[str, np.ndarray]):
     from minari.data_collector import EpisodeBuffer
 
@@ -196,7 +191,10 @@ def _episode_buffers(stream: dict[str, np.ndarray]):
 
 def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: int = 100, force: bool = False,
           quiet: bool = False) -> dict:
-    """Generate, write (Minari) and manifest one dataset; returns the manifest. Deterministic from ``seed``."""
+    """Generate, write (Minari) and manifest one dataset; returns the manifest. Deterministic from ``seed``.
+
+    Minari writes into a scratch root beside the dataset; only the finished, fsynced directory replaces the old one
+    (which stays whole until then), and the manifest is written last (:func:`bench.core.artifacts.publish`)."""
     import minari
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -204,11 +202,12 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
     name = dataset_name(maze, size, seed)
     root = dataset_root(root)
     target = root / NAMESPACE / f"{name}-v0"
-    previous = read_manifest(name, root) if manifest_path(name, root).exists() else None
-    if target.exists():
-        if not force:
-            raise DatasetError(f"dataset {name} already exists at {target}; pass force=True (--force) to rebuild")
-        shutil.rmtree(target)
+    try:
+        previous = read_manifest(name, root) if manifest_path(name, root).exists() else None
+    except ArtifactError:  # an unreadable old manifest: the build replaces it
+        previous = None
+    if target.exists() and not force:
+        raise ArtifactError(f"dataset {name} already exists at {target}; pass force=True (--force) to rebuild")
     shutil.rmtree(root / "cache" / name, ignore_errors=True)
 
     started = time.perf_counter()
@@ -222,22 +221,42 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
     refs = evaluate.local_reference_scores(maze, episodes=reference_episodes)
     env = make_env(maze, continuing_task=True, reset_target=True)
     eval_env = make_env(maze, continuing_task=True, reset_target=False, max_episode_steps=spec.horizon)
-    written = time.perf_counter()
-    with _minari_path(root):
-        minari.create_dataset_from_buffers(
-            dataset_id=minari_id(name),
-            buffer=list(_episode_buffers(stream)),
-            env=env,
-            eval_env=eval_env,
-            algorithm_name=f"{RECIPE} (Q-iteration planner + PD waypoint controller, N(0, {ACTION_NOISE_STD}) noise)",
-            author="gcrl-bench",
-            code_permalink="bench/tasks/maze2d/datasets.py",
-            ref_min_score=refs["random"],
-            ref_max_score=refs["expert"],
-            description=f"PointMaze {maze}: {size} transitions of the D4RL maze2d noisy recipe, seed {seed}.",
-        )
-    write_s = time.perf_counter() - written
-    manifest = {
+    with artifacts.scratch_dir(target) as scratch:
+        written = time.perf_counter()
+        with _minari_path(scratch):
+            minari.create_dataset_from_buffers(
+                dataset_id=minari_id(name),
+                buffer=list(_episode_buffers(stream)),
+                env=env,
+                eval_env=eval_env,
+                algorithm_name=f"{RECIPE} (Q-iteration planner + PD waypoint controller, N(0, {ACTION_NOISE_STD}) "
+                               f"noise)",
+                author="gcrl-bench",
+                code_permalink="bench/tasks/maze2d/datasets.py",
+                ref_min_score=refs["random"],
+                ref_max_score=refs["expert"],
+                description=f"PointMaze {maze}: {size} transitions of the D4RL maze2d noisy recipe, seed {seed}.",
+            )
+        write_s = time.perf_counter() - written
+        staged = scratch / NAMESPACE / f"{name}-v0"
+        manifest = _manifest(name, maze, size, seed, spec, stream, flat, refs, reference_episodes,
+                             artifacts.sha256_file(staged / "data" / "main_data.hdf5"), generate_s, write_s)
+        if previous is not None and previous.get("flat_sha256") not in (None, manifest["flat_sha256"]):
+            manifest["previous_flat_sha256"] = previous["flat_sha256"]
+            print(f"warning: {name} rebuilt with different contents than its committed manifest "
+                  f"({previous['flat_sha256'][:12]} → {manifest['flat_sha256'][:12]}); the manifest is updated")
+        namespace_file = root / NAMESPACE / "namespace_metadata.json"  # what Minari's namespace listing reads
+        moves = {staged: target}
+        if not namespace_file.exists() and (scratch / NAMESPACE / namespace_file.name).exists():
+            moves[scratch / NAMESPACE / namespace_file.name] = namespace_file
+        artifacts.publish(manifest_path(name, root), manifest, moves)
+    _write_cache(name, flat, manifest, root)
+    return manifest
+
+
+def _manifest(name, maze, size, seed, spec, stream, flat, refs, reference_episodes, file_sha256, generate_s,
+              write_s) -> dict:
+    return {
         "name": name,
         "minari_id": minari_id(name),
         "recipe": RECIPE,
@@ -250,7 +269,7 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
         "goals_reached": int(stream["reached"].sum()),
         "action_noise_std": ACTION_NOISE_STD,
         "success_radius": SUCCESS_RADIUS,
-        "file_sha256": file_checksum(_hdf5_path(name, root)),
+        "file_sha256": file_sha256,
         "flat_sha256": flat_checksum(flat),
         "reference_scores": {
             "d4rl": {"min": spec.d4rl_ref[0], "max": spec.d4rl_ref[1]},
@@ -260,42 +279,47 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
         "timing_s": {"generate": round(generate_s, 2), "write": round(write_s, 2)},
         "generation_steps_per_s": round(size / generate_s, 1),
     }
-    if previous is not None and previous.get("flat_sha256") not in (None, manifest["flat_sha256"]):
-        manifest["previous_flat_sha256"] = previous["flat_sha256"]
-        print(f"warning: {name} rebuilt with different contents than its committed manifest "
-              f"({previous['flat_sha256'][:12]} → {manifest['flat_sha256'][:12]}); the manifest is updated")
-    _write_json_atomic(manifest_path(name, root), manifest)
-    _write_cache(name, flat, manifest, root)
-    return manifest
-
-
-def _write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
 
 
 def read_manifest(name: str, root=None) -> dict:
-    path = manifest_path(name, root)
-    if not path.exists():
-        raise DatasetError(f"no manifest for dataset {name} at {path}")
-    return json.loads(path.read_text())
+    return artifacts.read_manifest(manifest_path(name, root), f"dataset {name}", build_command(name))
 
 
-def _build_command(name: str) -> str:
+def build_command(name: str, force: bool = False) -> str:
+    """The command that (re)builds dataset ``name`` (``--force`` for one that is there but damaged)."""
     _, maze, tag, seed = name.split("-")
-    return f"python -m bench build --maze {maze} --size {tag} --seed {seed[1:]}"
+    return f"python -m bench build --maze {maze} --size {tag} --seed {seed[1:]}" + (" --force" if force else "")
+
+
+def state(name: str, root=None) -> str:
+    """``"built"`` / ``"incomplete"`` / ``"missing"`` (:func:`bench.core.artifacts.state`; checksums not read)."""
+    return artifacts.state(manifest_path(name, root), [_hdf5_path(name, root)])
+
+
+def needs_build(name: str, root=None, check_file: bool = False) -> str | None:
+    """``None`` when dataset ``name`` is built (and, with ``check_file``, its file matches its manifest's sha256);
+    otherwise why not, as a phrase after the name ("is incomplete (…)")."""
+    files = [_hdf5_path(name, root)]
+    if artifacts.state(manifest_path(name, root), files) != "built":
+        return artifacts.describe(manifest_path(name, root), files)
+    if check_file:
+        try:
+            expected = read_manifest(name, root).get("file_sha256")
+        except ArtifactError:
+            return "has an unreadable manifest"
+        if artifacts.sha256_file(files[0]) != expected:
+            return "does not match its manifest's sha256 (damaged, edited, or cut short by an interrupted build)"
+    return None
 
 
 def _write_cache(name: str, flat: TensorDict, manifest: dict, root) -> None:
+    """The flat memmap cache, built in a scratch directory and installed whole (``source.json`` names its data)."""
     cache = dataset_root(root) / "cache" / name
-    tmp = cache.with_name(cache.name + f".tmp{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    flat.memmap(tmp)
-    (tmp / "source.json").write_text(json.dumps({"flat_sha256": manifest["flat_sha256"]}))
-    shutil.rmtree(cache, ignore_errors=True)
-    os.replace(tmp, cache)
+    with artifacts.scratch_dir(cache) as scratch:
+        staged = scratch / name
+        flat.memmap(staged)
+        artifacts.write_manifest(staged / "source.json", {"flat_sha256": manifest["flat_sha256"]})
+        artifacts.install(staged, cache)
 
 
 def load_minari(name: str, root=None) -> TensorDict:
@@ -332,34 +356,38 @@ def load(name: str, device: str | torch.device = "cpu", root=None) -> TensorDict
     """The verified flat TensorDict of dataset ``name`` on ``device`` (memmap cache after the first load)."""
     root = dataset_root(root)
     hdf5 = _hdf5_path(name, root)
-    if not manifest_path(name, root).exists() or not hdf5.exists():
-        raise DatasetError(f"dataset {name} is not built under {root}; build it with: {_build_command(name)}")
-    manifest = read_manifest(name, root)
+    manifest = artifacts.require(f"dataset {name}", manifest_path(name, root), [hdf5], build_command(name))
     cache = root / "cache" / name
     flat = None
-    if (cache / "source.json").exists():
-        source = json.loads((cache / "source.json").read_text())
-        if source.get("flat_sha256") == manifest["flat_sha256"]:
+    try:
+        source = artifacts.read_manifest(cache / "source.json", "cache", "")
+    except ArtifactError:  # no cache yet, or a damaged one: made again from the verified Minari file
+        source = {}
+    if source.get("flat_sha256") == manifest["flat_sha256"]:
+        try:
             flat = TensorDict.load_memmap(cache)
-            if flat_checksum(flat) != manifest["flat_sha256"]:
-                flat = None  # a damaged cache is rebuilt from the verified Minari file
+        except Exception:  # noqa: BLE001 - an unreadable cache is made again from the verified file
+            flat = None
+        if flat is not None and flat_checksum(flat) != manifest["flat_sha256"]:
+            flat = None  # a damaged cache is rebuilt from the verified Minari file
     if flat is None:
-        if file_checksum(hdf5) != manifest["file_sha256"]:
-            raise DatasetError(
-                f"dataset {name}: {hdf5} does not match its manifest checksum; the file is corrupt or was edited. "
-                f"Rebuild it with: {_build_command(name)} --force")
+        artifacts.verify(f"dataset {name}", artifacts.sha256_file(hdf5), manifest.get("file_sha256"),
+                         build_command(name, force=True), hdf5)
         flat = load_minari(name, root)
-        if flat_checksum(flat) != manifest["flat_sha256"]:
-            raise DatasetError(f"dataset {name}: the data read from Minari does not match the manifest")
+        artifacts.verify(f"dataset {name} (its flat arrays, read through Minari)", flat_checksum(flat),
+                         manifest.get("flat_sha256"), build_command(name, force=True), hdf5)
         _write_cache(name, flat, manifest, root)
         flat = TensorDict.load_memmap(cache)
     return flat.to(device) if torch.device(device).type != "cpu" else flat.clone()
 
 
 def ensure(maze: str, size: int, seed: int = 0, root=None, quiet: bool = False) -> str:
-    """Build the dataset if it is not on disk yet; returns its name."""
+    """Build the dataset unless it is built (manifest and file there: :func:`state`); an incomplete one (a killed
+    build, or only its committed manifest) is rebuilt, saying so on one line. Returns its name."""
     name = dataset_name(maze, size, seed)
-    if not _hdf5_path(name, root).exists():
+    reason = needs_build(name, root)
+    if reason is not None:
+        artifacts.note(f"dataset {name} {reason}: building it")
         build(maze, size, seed, root=root, force=True, quiet=quiet)
     return name
 
