@@ -88,20 +88,6 @@ def _cmd_migrate(args) -> int:
     return 1 if out["errors"] else 0
 
 
-def _cmd_migrate(args) -> int:
-    from bench.core.migrate import migrate_results
-    from bench.core.records import SCHEMA_VERSION
-
-    out = migrate_results(args.results_dir)
-    for folder, n in sorted(out["migrated"].items()):
-        print(f"{folder}: {n} record(s) migrated to schema {SCHEMA_VERSION}")
-    print(f"{sum(out['migrated'].values())} migrated, {out['current']} already at schema {SCHEMA_VERSION}, "
-          f"{len(out['skipped'])} other JSON file(s) left alone, {len(out['errors'])} error(s)")
-    for path, message in out["errors"]:
-        print(f"  {path}: {message}", file=sys.stderr)
-    return 1 if out["errors"] else 0
-
-
 def _cmd_perf(args) -> int:
     from bench.perf import main as perf_main
 
@@ -165,10 +151,6 @@ def build_parser() -> argparse.ArgumentParser:
         rep.set_defaults(func=report.main)
     except ImportError:
         pass
-
-    migrate = sub.add_parser("migrate", help="rewrite result records of older schemas to the current one, in place")
-    migrate.add_argument("--results-dir", default="results", help="searched recursively for records (default results)")
-    migrate.set_defaults(func=_cmd_migrate)
 
     migrate = sub.add_parser("migrate", help="rewrite result records of older schemas to the current one, in place")
     migrate.add_argument("--results-dir", default="results", help="searched recursively for records (default results)")

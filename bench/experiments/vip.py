@@ -85,7 +85,7 @@ from algos import r3m as r3m_mod
 from algos import vip as vip_mod
 from bench.core import artifacts, loop
 from bench.core.agent import Agent
-from bench.core.config import apply_override
+from bench.core.config import apply_override, check_ranges
 from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, write_record
 from bench.tasks.fetch import data as vip_data
 from bench.tasks.fetch import envs as fetch
@@ -151,7 +151,15 @@ def resolve(method: str, task: str, profile: str, seed: int = 0, overrides: Iter
     vip_data.check_task(cfg["task"])
     if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
         raise ValueError(f"eval.protocols of a VIP-table run must be [{PROTOCOL!r}], got {cfg['eval']['protocols']}")
+    check_ranges(cfg, RANGES)
     return cfg
+
+
+# what a run's values must satisfy beyond their types (checked before any work starts)
+RANGES = {"seed": (0, None), "threads": (1, None), "data.seed": (0, None), "repr.steps": (0, None),
+          "repr.batch_size": (1, None), "repr.log_every": (1, None), "repr.lr": (0.0, None),
+          "policy.steps": (0, None), "policy.batch_size": (1, None), "policy.log_every": (1, None),
+          "policy.lr": (0.0, None), "policy.tau": (0.0, None), "eval.envs": (1, None), "eval.episodes": (1, None)}
 
 
 # ------------------------------------------------------------------------------------------------- pieces
