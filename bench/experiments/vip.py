@@ -209,11 +209,12 @@ def _cache_lock(path: Path):
 def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
     """The (cached) pre-trained encoder for ``cfg``: ``(encoder, info, curve)``."""
     r = cfg["repr"]
+    generator = _seeded_generator(int(cfg["seed"]) * 1000 + 1)  # before the encoder: its init is part of the seed
     encoder = vip_mod.ConvEncoder(int(r["embed_dim"]), fetch.FRAME_SIZE)
     videos, lengths, sources = _repr_videos(cfg)
     body = {k: v for k, v in r.items() if k != "log_every"}
     key = hashlib.sha256(json.dumps({"sources": sources, "repr": body, "seed": cfg["seed"],
-                                     "version": 1}, sort_keys=True).encode()).hexdigest()[:16]
+                                     "version": 2}, sort_keys=True).encode()).hexdigest()[:16]
     where = cfg["task"] if r["source"] == "demos" else "corpus"
     path = _cache_dir(cfg) / f"{r['kind']}-{where}-{key}.pt"
     sidecar = path.with_suffix(".json")  # the cache's manifest (the .pt's sha256), written after the .pt
@@ -230,7 +231,6 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
                 artifacts.note(f"warning: {error.args[0].split('; ')[0]}: discarding it and training it again")
                 artifacts.discard(sidecar)
                 artifacts.discard(path)
-        generator = _seeded_generator(int(cfg["seed"]) * 1000 + 1)
         common = {"num_negatives": int(r["num_negatives"]), "l1_weight": float(r["l1_weight"]),
                   "l2_weight": float(r["l2_weight"]), "crop_scale": r["crop_scale"], "generator": generator}
         if r["kind"] == "vip":
