@@ -15,6 +15,7 @@ ALGORITHMS: dict[str, str] = {
     "msg": "algos.msg:PROFILES",
     "msg_her": "algos.msg:HER_PROFILES",
     "mppi": "algos.mppi:PROFILES",
+    "mppi_qrl": "algos.mppi:QRL_PROFILES",
 }
 
 

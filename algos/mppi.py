@@ -35,6 +35,8 @@ Deviations (the paper gives none of K, H, λ, σ; ``paper`` holds the values cho
 | sample 1 = the noise-free mean | not specified | Keeps the warm-started plan among the candidates. |
 | quick: ``samples = 32``, ``horizon = 24`` | 1000 / 64 | 2-core CPU budget (docs/methods/mppi.md: episodes/s). |
 | smoke: ``samples = 8``, ``horizon = 8`` | 1000 / 64 | Plumbing check in seconds, not meant to score. |
+| MPPI with QRL value: cost Σ_t max_c d_c(ẑ_t, f_c(g)) over the horizon, all critics | "the quasimetric as the cost" (QRL paper, Sec. 5), horizon sum and critic reduction not stated | The actor's own objective (max over critics of d from the predicted latent to the goal), summed over the planned steps. |
+| MPPI with QRL value: the QRL run of the same maze, seed and profile (suite ``needs``) | a trained QRL | The runner runs it first when missing and refuses its weights when their checksum or config differ. |
 | quick: ``eval.episodes = 50`` per protocol (suite methods: 500) | a few hundred episodes | Planning is the evaluation's cost (≈ 0.1–0.3 episodes/s here at quick, docs/methods/mppi.md). |
 """
 from __future__ import annotations
@@ -56,8 +58,53 @@ PROFILES = {
                           "iterations": 1, "cost": "sparse"},
               "train": {"steps": 0}, "eval": {"episodes": 4}},
 }
+# MPPI with QRL value: the same planner on a trained QRL run's latent dynamics, its quasimetric as the cost; the
+# runner fills ``needs.qrl`` (that run's config hash) and ``inputs.qrl`` (its record) from the suite's "needs".
+QRL_PROFILES = {
+    name: {**profile, "planner": {**profile["planner"], "model": "qrl", "cost": "qrl"},
+           "needs": {"qrl": None}, "inputs": {"qrl": None}}
+    for name, profile in PROFILES.items()
+}
 CONFIG_RANGES = {"planner.horizon": (1, None), "planner.samples": (1, None), "planner.temperature": (1e-12, None),
                  "planner.noise_std": (0.0, None), "planner.iterations": (1, None)}
+
+
+class QRLValue:
+    """A trained QRL's latent model and cost for the planner (QRL paper, Sec. 5: MPPI on the learned latent
+    dynamics with the quasimetric as the cost), over all of its critics:
+
+    - ``model(s [N, 4], a [N, K, H, 2]) → ẑ [N, K, H, C, Z]``: z₀ = f_c(s), ẑ_{t+1} = T_c(ẑ_t, a_t) for each critic c;
+    - ``cost(ẑ, g [N, 4]) → [N, K]``: Σ_t max_c d_c(ẑ_{c,t}, f_c(g)), the actor's objective (the max over critics
+      of the quasimetric from the predicted next latent to the goal) summed over the horizon.
+    """
+
+    def __init__(self, loss_module):
+        self.critics = list(loss_module.critics)
+
+    @torch.no_grad()
+    def model(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        n, k, h, _ = actions.shape
+        actions = actions.float()
+        per_critic = []
+        for critic in self.critics:
+            z = critic.encoder(state.float()).unsqueeze(1).expand(n, k, -1).reshape(n * k, -1)
+            steps = []
+            for t in range(h):
+                z = critic.predict_next(z, actions[:, :, t].reshape(n * k, -1))
+                steps.append(z.reshape(n, k, -1))
+            per_critic.append(torch.stack(steps, 2))
+        return torch.stack(per_critic, 3)
+
+    @torch.no_grad()
+    def cost(self, latents: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        n, k, h, _, width = latents.shape
+        distances = []
+        for c, critic in enumerate(self.critics):
+            goal_p = critic.projector(critic.encoder(goal.float()))  # [N, P]
+            pred_p = critic.projector(latents[:, :, :, c].reshape(-1, width))
+            goal_p = goal_p[:, None, None].expand(n, k, h, -1).reshape(pred_p.shape[0], -1)
+            distances.append(critic.iqe(pred_p, goal_p).reshape(n, k, h))
+        return torch.stack(distances, -1).amax(-1).sum(-1)
 
 
 def make_planner(cfg: dict, model: Callable, cost: Callable, generator: torch.Generator) -> "MPPIPlanner":

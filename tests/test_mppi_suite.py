@@ -25,3 +25,77 @@ def test_mppi_config_is_checked():
         maze2d.resolve("mppi", "umaze", "smoke", 0, ["planner.samples=0"])
     with pytest.raises(ConfigError, match="planner.horizon=2.5: expected an integer"):
         maze2d.resolve("mppi", "umaze", "smoke", 0, ["planner.horizon=2.5"])
+
+
+# ------------------------------------------------------------------------------------- MPPI with QRL value
+@pytest.fixture(scope="module")
+def qrl_run(umaze_name, tmp_path_factory):
+    """A (barely) trained QRL run with kept weights: what MPPI with QRL value plans on."""
+    path = tmp_path_factory.mktemp("qrl") / "qrl.json"
+    cfg = maze2d.resolve("qrl", "umaze", "smoke", 0, ["train.steps=30", "eval.episodes=2"])
+    record = maze2d.run(cfg, path, quiet=True)
+    assert record["status"] == "ok"
+    return path, record
+
+
+def _mppi_qrl_cfg(path, extra=()):
+    return maze2d.resolve("mppi_qrl", "umaze", "smoke", 0, [f"inputs.qrl={path}", "eval.episodes=2",
+                                                            'eval.protocols=["multi_goal"]', *extra])
+
+
+def test_mppi_qrl_plans_on_the_kept_qrl_run(qrl_run, tmp_path):
+    path, record = qrl_run
+    cfg = _mppi_qrl_cfg(path, [f"needs.qrl={record['config_hash']}"])
+    out = maze2d.run(cfg, tmp_path / "mppi_qrl.json", quiet=True)
+    assert out["status"] == "ok" and out["metrics"]["multi_goal"]["episodes"] == 2
+    assert out["config"]["inputs"]["qrl"] == str(path)
+
+
+def test_mppi_qrl_refuses_missing_tampered_or_mismatched_qrl_weights(qrl_run, tmp_path):
+    path, record = qrl_run
+    with pytest.raises(ConfigError, match="inputs.qrl: mppi_qrl needs a finished qrl run"):
+        maze2d.run(maze2d.resolve("mppi_qrl", "umaze", "smoke", 0, ["eval.episodes=1"]), tmp_path / "a.json", quiet=True)
+    with pytest.raises(maze2d.artifacts.ArtifactError, match="planned on 000000000000"):
+        maze2d.run(_mppi_qrl_cfg(path, ["needs.qrl=" + "0" * 64]), tmp_path / "b.json", quiet=True)
+    copy = tmp_path / "qrl.json"
+    copy.write_text(path.read_text())
+    weights = (path.parent / record["weights"]["file"]).read_bytes()
+    (tmp_path / record["weights"]["file"]).write_bytes(weights[:-4] + b"\0\0\0\0")
+    with pytest.raises(maze2d.artifacts.ArtifactError, match=r"weights of run qrl/umaze/smoke-seed0 .*does not match"):
+        maze2d.run(_mppi_qrl_cfg(copy), tmp_path / "c.json", quiet=True)
+
+
+def test_the_runner_plans_the_qrl_dependency_first(tmp_path):
+    from bench.suites import runner
+    from bench.suites import suite as suites
+
+    suite = suites.load_suite("qrl_maze2d")
+    backend = runner.Backend.of_module("bench.experiments.maze2d")
+    plan = runner.build_plan(suite, "smoke", [0, 1], suites.select_methods(suite, "mppi_qrl"), ["umaze"], [],
+                             str(tmp_path), backend)
+    assert [s.algo for s in plan.specs] == ["qrl", "qrl", "mppi_qrl", "mppi_qrl"]
+    qrl, dependent = plan.specs[0], plan.specs[2]
+    assert dependent.cfg["needs"] == {"qrl": qrl.config_hash} and dependent.cfg["inputs"] == {"qrl": qrl.record_path}
+    assert [[s.algo for s in wave] for wave in runner.waves(plan.specs)] == [["qrl", "qrl"], ["mppi_qrl", "mppi_qrl"]]
+    assert runner.unmet_needs(dependent, suites.current_schema()) == ["qrl/umaze/seed0 (missing)"]
+    # where the dependency's record lies is not part of the run's identity; its config is
+    moved = dict(dependent.cfg, inputs={"qrl": "elsewhere.json"})
+    assert maze2d.config_hash(moved) == dependent.config_hash
+    assert maze2d.config_hash(dict(dependent.cfg, needs={"qrl": "0" * 64})) != dependent.config_hash
+
+
+@pytest.mark.slow
+def test_mppi_with_trained_qrl_value_beats_the_untrained_qrl_planner(umaze_name, tmp_path):
+    """The quick QRL (shortened) as the planner's model and cost against the untrained QRL's, umaze multi-goal."""
+    common = ["dataset.size=30000", "eval.episodes=2", "train.eval_every=0", 'eval.protocols=["multi_goal"]']
+    scores = {}
+    for steps in (3000, 0):
+        qrl = tmp_path / f"qrl{steps}.json"
+        assert maze2d.run(maze2d.resolve("qrl", "umaze", "quick", 0, common + [f"train.steps={steps}"]), qrl,
+                          quiet=True)["status"] == "ok"
+        cfg = maze2d.resolve("mppi_qrl", "umaze", "quick", 0, [f"inputs.qrl={qrl}", "eval.episodes=40",
+                                                              'eval.protocols=["multi_goal"]', "dataset.size=30000"])
+        scores[steps] = maze2d.run(cfg, tmp_path / f"mppi{steps}.json", quiet=True)["metrics"]["multi_goal"]
+    trained, untrained = scores[3000], scores[0]
+    se = trained["normalized_d4rl_se"] + untrained["normalized_d4rl_se"]
+    assert trained["normalized_d4rl"] > untrained["normalized_d4rl"] + 2 * se, (trained, untrained)

@@ -14,7 +14,9 @@ from pathlib import Path
 from typing import IO, Any, Callable
 
 SCHEMA_VERSION = 2  # docs/interfaces.md; bump when a record's meaning changes (and add a migration: bench/core/migrate.py)
-EXECUTION_KEYS = ("threads",)  # how a run executes, not what it computes: left out of the hash
+# how a run executes, not what it computes: left out of the hash (``inputs``: where the records of the runs it
+# depends on lie; their config hashes are in ``needs``, which is hashed)
+EXECUTION_KEYS = ("threads", "inputs")
 VERSION_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium-robotics", "mujoco", "minari", "numpy")
 
 

@@ -220,12 +220,37 @@ def planner_policy(cfg: dict, module):
     from bench.tasks.maze2d import simulator
 
     p = cfg["planner"]
-    if p.get("model", "simulator") != "simulator":
-        raise ConfigError(f"planner.model={p['model']}: valid: simulator")
-    sim = simulator.PointMazeSimulator(cfg["maze"])
     generator = torch.Generator().manual_seed(int(cfg["seed"]))
-    planner = module.make_planner(cfg, sim.model_fn, simulator.make_cost(p["cost"], cfg["maze"]), generator)
+    if p["model"] == "simulator":
+        sim = simulator.PointMazeSimulator(cfg["maze"])
+        model, cost = sim.model_fn, simulator.make_cost(p["cost"], cfg["maze"])
+    elif p["model"] == "qrl":
+        value = module.QRLValue(needed_agent(cfg, "qrl").loss_module)
+        if p["cost"] != "qrl":
+            raise ConfigError(f"planner.cost={p['cost']}: a QRL-model planner plans with its quasimetric; valid: qrl")
+        model, cost = value.model, value.cost
+    else:
+        raise ConfigError(f"planner.model={p['model']}: valid: simulator, qrl")
+    planner = module.make_planner(cfg, model, cost, generator)
     return TensorDictModule(simulator.PlannerPolicy(planner), in_keys=["observation", "goal"], out_keys=["action"])
+
+
+def needed_agent(cfg: dict, dependency: str):
+    """The trained agent of the run ``cfg`` depends on (``inputs.<dependency>``: its record), verified: its weights'
+    checksum, and its config against the hash the runner planned with (``needs.<dependency>``)."""
+    path = (cfg.get("inputs") or {}).get(dependency)
+    if not path:
+        raise ConfigError(f"inputs.{dependency}: {cfg['algo']} needs a finished {dependency} run of the same maze and "
+                          f"seed; run it in a sweep (the suite declares the dependency) or --set "
+                          f"inputs.{dependency}=<its record>")
+    agent, record = load_agent(path)
+    wanted = (cfg.get("needs") or {}).get(dependency)
+    found = config_hash(record["config"])
+    if wanted is not None and found != wanted:
+        raise artifacts.ArtifactError(
+            f"{dependency} run {path} has config {found[:12]}…, but this run was planned on {wanted[:12]}…; "
+            f"produce it with: {_rerun_command(record, Path(path))}")
+    return agent
 
 
 def run_planner(cfg: dict, module, record_path: Path, name: str, manifest: dict, started: float,

@@ -63,6 +63,7 @@ class RunSpec:
     job: str = DEFAULT_JOB
     sys_path: list[str] = dataclasses.field(default_factory=lambda: [ex.REPO_ROOT])
     runner_meta: dict = dataclasses.field(default_factory=dict)
+    needs: dict = dataclasses.field(default_factory=dict)  # {algo: (record_path, config_hash)} it runs on
 
     @property
     def key(self) -> str:
@@ -185,11 +186,34 @@ class Plan:
     not_implemented: list[tuple[str, str]]  # (display, reason)
 
 
+def with_dependencies(suite: dict, methods: list[dict]) -> list[dict]:
+    """``methods`` and, first, every method they declare in ``"needs"`` (the suite's method of that algo), so a
+    dependency the user did not select is still planned and run first when its record is missing."""
+    by_algo = {m["algo"]: m for m in suite["methods"] if m.get("algo")}
+    ordered: list[dict] = []
+
+    def add(method: dict, chain: tuple = ()) -> None:
+        for dep in method.get("needs", []):
+            if dep not in by_algo:
+                raise UsageError(f"suite {suite['name']}: {method['display']} needs {dep!r}, which is not a method "
+                                 f"of the suite; valid: {', '.join(by_algo)}")
+            if dep in chain:
+                raise UsageError(f"suite {suite['name']}: circular needs {' -> '.join(chain + (dep,))}")
+            add(by_algo[dep], chain + (dep,))
+        if method not in ordered:
+            ordered.append(method)
+
+    for method in methods:
+        add(method, (method.get("algo"),))
+    return ordered
+
+
 def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict], mazes: list[str],
                overrides: list[str], results_dir: str, backend: Backend, threads: int = 1,
                command: str = "") -> Plan:
     specs, missing = [], []
-    for method in methods:
+    planned: dict[tuple, RunSpec] = {}
+    for method in with_dependencies(suite, methods):
         ok, reason = backend.implemented(method.get("algo"))
         if not ok:
             missing.append((method["display"], reason))
@@ -207,14 +231,49 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
                 evc = cfg.get("eval") if isinstance(cfg, dict) else None
                 if isinstance(evc, dict) and list(evc.get("protocols", protocols)) != protocols:
                     raise RuntimeError(f"resolve() ignored {protocols_override(protocols)}: got {evc.get('protocols')}")
-                specs.append(RunSpec(
+                needs = {}
+                for dep in method.get("needs", []):
+                    if (dep, maze, seed) not in planned:
+                        raise UsageError(f"{algo}/{maze}/seed{seed} needs {dep}/{maze}/seed{seed}, which cannot be "
+                                         f"planned ({dict(missing).get(dep, 'not implemented')})")
+                    dep_spec = planned[(dep, maze, seed)]
+                    needs[dep] = (dep_spec.record_path, dep_spec.config_hash)
+                if needs:  # the dependency's config is part of this run's; where its record lies is not
+                    cfg["needs"] = {dep: h for dep, (_, h) in needs.items()}
+                    cfg["inputs"] = {dep: path for dep, (path, _) in needs.items()}
+                spec = RunSpec(
                     suite=suite["name"], method=method["display"], algo=algo, maze=maze, profile=profile,
                     seed=seed, protocols=protocols, overrides=list(overrides), cfg=canonical(cfg),
                     config_hash=config_hash(cfg),
                     record_path=str(record_path(results_dir, suite["name"], algo, maze, profile, seed)),
                     threads=threads, job=backend.job,
-                    runner_meta={"command": command, "deviations": deviations}))
+                    runner_meta={"command": command, "deviations": deviations}, needs=needs)
+                planned[(algo, maze, seed)] = spec
+                specs.append(spec)
     return Plan(specs, missing)
+
+
+def waves(specs: list[RunSpec]) -> list[list[RunSpec]]:
+    """The specs in rounds: each round holds the runs whose dependencies are not run in this or a later round."""
+    left, rounds = list(specs), []
+    while left:
+        pending = {s.record_path for s in left}
+        ready = [s for s in left if not any(path in pending for path, _ in s.needs.values())]
+        if not ready:
+            raise RuntimeError(f"circular dependencies among {[s.key for s in left]}")
+        rounds.append(ready)
+        left = [s for s in left if s not in ready]
+    return rounds
+
+
+def unmet_needs(spec: RunSpec, schema: int) -> list[str]:
+    """The dependencies of ``spec`` whose record is not a finished run of the config ``spec`` was planned with."""
+    out = []
+    for dep, (path, cfg_hash) in spec.needs.items():
+        state, _ = classify_record(path, cfg_hash, schema)
+        if state != "ok":
+            out.append(f"{dep}/{spec.maze}/seed{spec.seed} ({state})")
+    return out
 
 
 # -------------------------------------------------------------------------------------------------------- sweep
@@ -230,6 +289,7 @@ class SweepResult:
     superseded: list = dataclasses.field(default_factory=list)
     schema_mismatch: list = dataclasses.field(default_factory=list)
     kept_failed: list = dataclasses.field(default_factory=list)
+    blocked: list = dataclasses.field(default_factory=list)  # not run: a dependency is not there
 
 
 def run_specs(specs: list[RunSpec], executor: ex.Executor, ui: SweepUI | None = None,
@@ -347,13 +407,25 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     if todo:
         backend.prepare(todo, console)
         folder = Path(results_dir) / "scratch" / "submitit" / suite["name"]
-        executor_obj = ex.make_executor(executor, jobs=n_jobs, threads=n_threads, folder=folder,
-                                        ray_address=ray_address, timeout_min=timeout_min,
-                                        gpus_per_run=gpus_per_run, slurm_partition=slurm_partition)
-        console.print(f"executor: {executor_obj.describe()}")
+        results = []
         try:
-            with SweepUI(len(todo), console=console, enabled=progress) as ui:
-                results = run_specs(todo, executor_obj, ui=ui, on_result=on_result)
+            for wave in waves(todo):
+                ready = []
+                for spec in wave:
+                    unmet = unmet_needs(spec, schema)
+                    if unmet:  # no record: the next sweep tries again once the dependency is there
+                        res.blocked.append(spec.key)
+                        console.print(f"[red]{spec.key}: not run, it needs {', '.join(unmet)}")
+                    else:
+                        ready.append(spec)
+                if not ready:
+                    continue
+                executor_obj = ex.make_executor(executor, jobs=n_jobs, threads=n_threads, folder=folder,
+                                                ray_address=ray_address, timeout_min=timeout_min,
+                                                gpus_per_run=gpus_per_run, slurm_partition=slurm_partition)
+                console.print(f"executor: {executor_obj.describe()}")
+                with SweepUI(len(ready), console=console, enabled=progress) as ui:
+                    results += run_specs(ready, executor_obj, ui=ui, on_result=on_result)
         except KeyboardInterrupt:
             res.interrupted = True
             done = sum(1 for s in todo if classify_record(s.record_path, s.config_hash, schema)[0] in ("ok", "failed"))
