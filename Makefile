@@ -11,6 +11,7 @@ SEEDS ?= 3
 JOBS ?=
 METHODS ?=
 EXTRA ?=
+FRESH ?=
 TEST_WORKERS ?= 2
 REPORT_SUITES ?= qrl_maze2d vip_offline_rl
 
@@ -28,9 +29,10 @@ venv: $(BIN)/.installed
 data: venv
 	$(BIN)/python -m bench build --profile $(PROFILE)
 
+# FRESH=1 regenerates every run of the suite from scratch (finished records are moved aside, not deleted).
 bench: data
 	$(BIN)/python -m bench sweep --suite $(SUITE) --profile $(PROFILE) --seeds $(SEEDS) \
-		$(if $(JOBS),--jobs $(JOBS)) $(if $(METHODS),--methods $(METHODS)) $(EXTRA)
+		$(if $(JOBS),--jobs $(JOBS)) $(if $(METHODS),--methods $(METHODS)) $(if $(FRESH),--fresh) $(EXTRA)
 
 # The VIP table (Fetch, simulation): the runner builds its demo sets and corpus itself before the first run.
 # SEEDS defaults to 1 here for now: one quick seed of the 28 runs is ~30-40 min of one thread, and this machine's
@@ -38,7 +40,7 @@ bench: data
 bench-vip: SEEDS = 1
 bench-vip: venv
 	$(BIN)/python -m bench sweep --suite vip_offline_rl --profile $(PROFILE) --seeds $(SEEDS) \
-		$(if $(JOBS),--jobs $(JOBS)) $(if $(METHODS),--methods $(METHODS)) $(EXTRA)
+		$(if $(JOBS),--jobs $(JOBS)) $(if $(METHODS),--methods $(METHODS)) $(if $(FRESH),--fresh) $(EXTRA)
 
 report: venv
 	for suite in $(REPORT_SUITES); do $(BIN)/python -m bench report --suite $$suite || exit 1; done
@@ -48,6 +50,14 @@ perf: venv
 
 test: venv
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=15
+
+# Moves every record of SUITE aside (kept as *.superseded-*, which no report reads), so the next `make bench`
+# regenerates the whole table; nothing is deleted.
+clean-results: venv
+	$(BIN)/python -c "from pathlib import Path; from bench.core.records import read_record; \
+	from bench.suites.suite import supersede; \
+	moved = [supersede(p, read_record(p)) for p in sorted(Path('results/runs/$(SUITE)').rglob('*.json'))]; \
+	print(len(moved), 'record(s) of $(SUITE) moved aside (*.superseded-*)')"
 
 test-slow: venv
 	$(BIN)/python -m pytest -q -m slow --durations=15

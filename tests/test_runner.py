@@ -238,6 +238,12 @@ def test_sweep_writes_records_and_skips_finished_runs(tmp_path):
     assert runner.main(args, backend=FAKE, console=c) == 0
     assert len(calls(tmp_path)) == 8
     assert "8 already done, 0 to run" in console_text(c)
+    # --fresh (make bench FRESH=1): every run again; the finished records are moved aside, not deleted
+    c = quiet()
+    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc,msg", "--mazes", "umaze,large", "--seeds", "2",
+                                  "--jobs", "2", "--fresh"), backend=FAKE, console=c) == 0
+    assert len(calls(tmp_path)) == 16 and len(records_on_disk(tmp_path)) == 8
+    assert len(list((tmp_path / "results").rglob("*.superseded-*"))) == 8
 
 
 def test_threads_override_reaches_the_job(tmp_path):

@@ -348,7 +348,8 @@ def run_specs(specs: list[RunSpec], executor: ex.Executor, ui: SweepUI | None = 
 def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = None, methods: str | None = None,
           mazes: str | None = None, overrides: list[str] | None = None, results_dir: str = "results",
           executor: str = "local", jobs: int | None = None, threads: int | None = None,
-          ray_address: str | None = None, retry_failed: bool = False, backend: Backend | None = None,
+          ray_address: str | None = None, retry_failed: bool = False, fresh: bool = False,
+          backend: Backend | None = None,
           console=None, progress: bool = True, on_result=None, command: str = "", timeout_min: int = 1440,
           gpus_per_run: float = 0, slurm_partition: str | None = None, report: bool = True) -> SweepResult:
     from rich.console import Console
@@ -376,6 +377,10 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     for spec in plan.specs:
         state, rec = classify_record(spec.record_path, spec.config_hash, schema)
         path = Path(spec.record_path)
+        if fresh and state in ("ok", "failed"):  # regenerate: the old record is kept aside, never deleted
+            console.print(f"{spec.key}: fresh run; the finished record moved to {supersede(path, rec).name}")
+            todo.append(spec)
+            continue
         if state == "ok" or (state == "failed" and not retry_failed):
             res.skipped += 1
             if state == "failed":
@@ -459,6 +464,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--executor", default="local", choices=ex.EXECUTORS)
     parser.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     parser.add_argument("--retry-failed", action="store_true", help="rerun runs whose record says failed")
+    parser.add_argument("--fresh", action="store_true",
+                        help="rerun every planned run; finished records are moved aside (*.superseded-*), not deleted")
     parser.add_argument("--results-dir", default="results")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="config override passed to every run (repeatable), e.g. --set train.steps=2000")
@@ -489,7 +496,7 @@ def main(args: argparse.Namespace, backend: Backend | None = None, console=None,
     try:
         res = sweep(args.suite, args.profile, seeds=args.seeds, methods=args.methods, mazes=args.mazes,
                     overrides=args.overrides, results_dir=args.results_dir, executor=args.executor, jobs=args.jobs,
-                    threads=args.threads, ray_address=args.ray_address, retry_failed=args.retry_failed,
+                    threads=args.threads, ray_address=args.ray_address, retry_failed=args.retry_failed, fresh=args.fresh,
                     backend=backend, console=console, progress=not args.no_progress, on_result=on_result,
                     command=sweep_command(args), timeout_min=args.timeout_min, gpus_per_run=args.gpus_per_run,
                     slurm_partition=args.slurm_partition, report=not args.no_report)
