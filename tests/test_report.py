@@ -297,3 +297,12 @@ def test_method_label_says_what_ran_and_the_seed_lookup_still_matches():
     assert tables.build_table(suite, [rec(64)], seed)["rows"]["MSG (#critic=64)"]["label"] == "MSG (#critic=64)"
     gcbc = next(m for m in suite["methods"] if m["algo"] == "gcbc")
     assert tables.method_label(gcbc, [dict(rec(8), algo="gcbc")]) == "GCBC"  # no template: the display name
+
+
+def test_report_on_a_directory_without_records_is_an_error(tmp_path, capsys):
+    args = report.add_arguments(argparse.ArgumentParser()).parse_args(["--suite", SUITE, "--results-dir",
+                                                                        str(tmp_path / "empty")])
+    assert report.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: no records of suite {SUITE} under ")
+    assert not (tmp_path / "empty").exists()  # nothing written

@@ -80,10 +80,15 @@ def main(args: argparse.Namespace, console=None) -> int:
     from rich.console import Console
 
     console = console or Console(stderr=True)
+    runs = Path(args.results_dir) / "runs" / args.suite
     try:
+        suites.load_suite(args.suite)
+        if not any(runs.rglob("*.json")) if runs.is_dir() else True:  # before anything is written
+            raise suites.UsageError(f"no records of suite {args.suite} under {runs}; run the suite first "
+                                    f"(python -m bench sweep --suite {args.suite}) or give --results-dir")
         out = generate(args.suite, args.results_dir, profile=getattr(args, "profile", None), console=console)
     except suites.UsageError as e:
-        console.print(f"[red]error: {e}")
+        print(f"error: {e}", file=sys.stderr)  # one line, not wrapped to the terminal
         return 2
     console.print(f"{out['records']} records -> {out['markdown']} and {out['csv']}")
     for p, path in out["markdowns"].items():
