@@ -306,3 +306,19 @@ def test_report_on_a_directory_without_records_is_an_error(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: no records of suite {SUITE} under ")
     assert not (tmp_path / "empty").exists()  # nothing written
+
+
+def test_the_report_shows_one_picture_per_method_and_maze(tmp_path):
+    from bench.report.markdown import pictures_markdown
+
+    suite = suites.load_suite("qrl_maze2d")
+    folder = tmp_path / "runs" / "qrl_maze2d" / "gcbc" / "umaze"
+    folder.mkdir(parents=True)
+    (folder / "quick-seed1.rollouts.png").write_bytes(b"\x89PNG")
+    records = [{"algo": "gcbc", "maze": "umaze", "status": "ok", "seed": s, "_path": f"runs/qrl_maze2d/gcbc/umaze/"
+                f"quick-seed{s}.json", "pictures": {"rollouts": f"quick-seed{s}.rollouts.png"}} for s in (2, 1)]
+    records.append({"algo": "qrl", "maze": "umaze", "status": "ok", "seed": 0, "_path": "x.json"})  # no picture
+    lines = pictures_markdown(suite, records, tmp_path)
+    shown = [line for line in lines if line.startswith("![")]
+    assert shown == ["![GCBC, umaze, seed 1](runs/qrl_maze2d/gcbc/umaze/quick-seed1.rollouts.png)\n"]
+    assert pictures_markdown(suite, records[2:], tmp_path) == []

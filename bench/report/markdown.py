@@ -100,6 +100,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
             L += [f"![IQM per method with 95% CIs]({bars.relative_to(results_dir).as_posix()})", ""]
         for maze, path in curves:
             L += [f"![learning curves, {maze}]({path.relative_to(results_dir).as_posix()})", ""]
+    L += pictures_markdown(suite, records, results_dir)
     not_impl = [(n, r) for n, r in table["rows"].items() if r["status"] == "not implemented"]
     no_runs = [n for n, r in table["rows"].items() if r["status"] == "no runs"]
     if not_impl or no_runs:
@@ -123,6 +124,28 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
     L += setting_markdown(suite)
     L += deviations_markdown(suite, records)
     return "\n".join(L) + "\n"
+
+
+def pictures_markdown(suite: dict, records: list[dict], results_dir: Path) -> list[str]:
+    """One picture per method and column: the lowest seed's evaluation episodes, as its run drew them."""
+    rows = []
+    for method in suite["methods"]:
+        for column in suite["mazes"]:
+            runs = sorted((r for r in records if r.get("algo") == method.get("algo") and r.get("maze") == column
+                           and r.get("status") == "ok" and (r.get("pictures") or {}).get("rollouts")),
+                          key=lambda r: r.get("seed", 0))
+            if runs:
+                picture = (results_dir / runs[0]["_path"]).parent / runs[0]["pictures"]["rollouts"]
+                if picture.is_file():
+                    rows.append(f"![{method['display']}, {column}, seed {runs[0]['seed']}]"
+                                f"({picture.relative_to(results_dir).as_posix()})")
+    if not rows:
+        return []
+    return ["## What the agents do", "",
+            "The first evaluation episodes of each protocol (the record's own tasks and seeds), drawn over the walls: "
+            "green paths reached their goal (star), red ones did not. Runs recorded before pictures were kept have "
+            "none (`python -m bench rollouts --record <record>` draws a run that kept its weights).", "",
+            *[row + "\n" for row in rows]]
 
 
 def setting_markdown(suite: dict) -> list[str]:
