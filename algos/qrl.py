@@ -50,8 +50,8 @@ The method, top to bottom as this file tells it
 
      .. math:: L_{λ} = λ \cdot \big(\mathrm{mean}_i\ \mathrm{relu}(d(z_i, z'_i) - c)^2 - ε^2\big),\quad c = 1,\ ε = 0.25.
 
-     The critic minimises ``L_λ``; ``λ_raw`` *ascends* it (a gradient-reversal op in front of λ, so the loop's single
-     backward + all optimizer steps is a descent–ascent step; λ_raw has its own AdamW, lr 1e-2, wd 0).
+     The critic minimises ``L_λ``; ``λ_raw`` *ascends* it (a gradient-reversal op in front of λ, so one backward +
+     the critic's optimizer steps is a descent–ascent step; λ_raw has its own AdamW, lr 1e-2, wd 0).
    - Latent dynamics: ``ẑ' = z + T([z, a])`` (residual MLP, last layer zero-initialised so ``T`` starts as identity),
 
      .. math:: L_{dyn} = w \cdot \mathrm{mean}_i\ \tfrac12\big(d(ẑ'_i, z'_i)^2 + d(z'_i, ẑ'_i)^2\big),\quad w = 1.
@@ -65,13 +65,23 @@ The method, top to bottom as this file tells it
    .. math:: L_{π} = \mathrm{mean}_i \max_k d_k\big(z^k_i + T_k([z^k_i, ã_i]),\ z'^k_{i-1}\big),
              \quad ã_i \sim π(\cdot | s_i, s'_{i-1})\ \text{(reparameterised)},
 
-   plus behaviour cloning on future-state goals (``g_future`` = state ``t+k`` of the same episode,
-   ``k = 1 + Geometric(1−0.99)``): ``L_{BC} = 0.05 · (−log π(a_data | s, g_future))``. The log-density of a dataset
+   plus behaviour cloning on future-state goals (``g_future`` = state ``t+k`` of the same episode, ``P(k) ∝ γ^{k−1}``
+   for ``k = 1..R``, ``R`` the states left in the episode, ``γ = 0.99``: the geometric law restricted to the episode's
+   rest and renormalised, the sampler's ``future`` kind with ``truncate: true``, as the authors' sampler
+   ``quasimetric_rl/data/base.py`` ``Dataset.__getitem__`` draws it):
+   ``L_{BC} = 0.05 · (−log π(a_data | s, g_future))``. The log-density of a dataset
    action follows the official Acme-style clipped tanh-Gaussian: for ``|a| < 0.999`` the tanh-Gaussian density, beyond
    that the Gaussian tail mass divided by the clipped width ``1 − 0.999``. No entropy term on Maze2D.
    Optional, off in every profile: ``loss.actor_future_goals`` also takes ``L_π`` over the goals ``g_future`` (the mean
    over both goal sets; the official code's online default ``add_goal_as_future_state``).
    AdamW, lr 3e-5. Evaluation action: the deterministic sample of TorchRL's ``TanhNormal`` (``tanh(μ)``).
+4. **Update order** (``optim.update_order``, ``"official"`` in every profile): as the official trainer
+   (``quasimetric_rl/modules/__init__.py`` ``QRLLosses.forward``) does it, each critic's terms are back-propagated and
+   its model and λ optimizers stepped first; then the actor's terms are built against the *stepped* dynamics,
+   projector and α, with the latents ``z, z'`` computed before the step (the goal latents ``z'_{i−1}`` re-projected by
+   the stepped projector), and the actor optimizer steps (:meth:`QRLLoss.official_step`, the agent's ``update``).
+   ``"joint"``: one backward over every term and then every optimizer (the loop's generic step; the actor sees the
+   critics from before the step).
 
 Networks (Maze2D, paper): Linear–ReLU MLPs, xavier-uniform weights, zero biases, no normalisation:
 encoder 4→1024→1024→1024→256; projector 256→1024→1024→2048 then IQE 64×32; dynamics [256+2]→1024×3→256 (residual);
@@ -91,11 +101,19 @@ Profiles and knobs
   records keep their config hash): ``loss.push_near_goals`` and ``loss.actor_future_goals`` (above),
   ``optim.cosine_decay`` (lrs that decay to 0 over ``train.steps``), ``model.iqe_fixed_alpha`` (hold the IQE
   max-mean mix α at a value instead of learning it).
+- ``optim.update_order`` (``"official"`` | ``"joint"``, item 4 above): ``"official"`` in every profile; at the quick
+  size it costs the same per step as ``"joint"`` (docs/methods/qrl.md).
 - ``model.autocast`` (``None`` = fp32, or ``"bf16"``; the IQE stays float32): ``None`` in every profile; not safe
   to switch on as it stands (docs/methods/qrl.md). ``GCRL_IQE_KERNEL`` (environment): ``auto`` | ``native`` | ``torch`` IQE form.
 
 Deviations
 ==========
+
+Against the paper and the authors' code (quasimetric-learning/quasimetric-rl @ 0a611a4, ``offline/run_maze2d.sh``;
+the file-by-file comparison is in docs/methods/qrl.md). As the authors have them in every profile, so no row: the BC
+goal law (``sampler.goals.goal = {"kind": "future", "gamma": 0.99, "truncate": true}``: ``quasimetric_rl/data/base.py``
+``Dataset.__getitem__`` draws ``Δ`` with probabilities ``γ^Δ`` masked to the episode's rest, i.e. renormalised) and
+the update order (``optim.update_order = "official"``: ``quasimetric_rl/modules/__init__.py`` ``QRLLosses.forward``).
 
 | value | paper value | why |
 |---|---|---|
@@ -109,10 +127,13 @@ Deviations
 | ``optim.critic_lr = 2e-3`` (quick) | 5e-4 | 16× smaller networks and 10× fewer steps; the prototype's working value, not budget-scaled. |
 | ``loss.bc_weight = 0.5`` (quick) | 0.05 | At 20k steps the value term alone gave a policy that fails medium / large (docs/methods/qrl.md). |
 | smoke: ``train.steps = 30``, ``train.batch_size = 64``, widths 32, latent 16, IQE 4 × 8, no budget scaling | the paper configuration | Plumbing check in seconds, not meant to learn. |
-| evaluation action: TorchRL's deterministic ``tanh(μ)`` (all profiles) | official code: argmax of the log-density over 100 samples | The official "mode" scored no better here (docs/methods/qrl.md). |
+| evaluation action: TorchRL's deterministic ``tanh(μ)`` (all profiles) | none in the authors' offline code (``offline/`` trains and saves checkpoints, it never acts); their online trainer (``online/trainer.py`` ``collect_rollout(eval=True)``) acts with ``SampleDist.mode`` (``quasimetric_rl/data/env_spec/act_distn/utils.py``): the most likely of 100 sampled actions | No Maze2D evaluation of theirs to follow; ``tanh(μ)`` is deterministic and needs no 100 samples per step, and the online "mode" scored no better here (docs/methods/qrl.md). |
+| BC tail threshold ``atanh(0.999)`` in float64 (3.80020117; all profiles) | float32 ``torch.atanh(torch.as_tensor(0.999))`` (3.80020761; ``AcmeTanhTransformedDistribution``, ``act_distn/utils.py``) | 1.7e-6 relative; rounding only. |
+| batches: ``train.batch_size`` transitions drawn uniformly *with* replacement at every step; ``train.steps = 200,000`` (paper) | shuffled epochs without replacement (``RandomSampler`` + ``BatchSampler``, ``drop_last``; ``quasimetric_rl/data/base.py`` ``get_dataloader``, ``offline/main.py``): ⌈200,000 / batches per epoch⌉ whole epochs, 200,080 batches on the 1M / 2M / 4M maze2d sets, of which the first is skipped by the resume check ``(epoch, it) <= (start_epoch, start_it)``, so 200,079 steps | The suite's one sampler serves every method; the same expected data per step, 0.04 % fewer steps. |
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -212,9 +233,15 @@ def interval_union_length(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return _IntervalUnionLength.apply(x, y)
 
 
+def _wide(t: torch.Tensor) -> torch.Tensor:
+    """``t`` in float32, or in float64 if it is float64 (bf16 / fp16 activations are widened, float64 kept)."""
+    return t if t.dtype == torch.float64 else t.float()
+
+
 def iqe_components(x: torch.Tensor, y: torch.Tensor, dim_per_component: int) -> torch.Tensor:
-    """IQE components ``d_k(x, y)``: ``x, y`` broadcastable ``[..., K·D]`` → ``[..., K]`` (computed in float32)."""
-    x, y = torch.broadcast_tensors(x.float(), y.float())
+    """IQE components ``d_k(x, y)``: ``x, y`` broadcastable ``[..., K·D]`` → ``[..., K]`` (computed in float32, or
+    float64 for float64 inputs)."""
+    x, y = torch.broadcast_tensors(_wide(x), _wide(y))
     batch_shape, K = x.shape[:-1], x.shape[-1] // dim_per_component
     x = x.reshape(-1, dim_per_component).contiguous()
     y = y.reshape(1, -1, dim_per_component).contiguous()
@@ -224,8 +251,8 @@ def iqe_components(x: torch.Tensor, y: torch.Tensor, dim_per_component: int) -> 
 def iqe_components_shared(x: torch.Tensor, ys: Sequence[torch.Tensor], dim_per_component: int) -> list[torch.Tensor]:
     """``[d_k(x, y) for y in ys]`` for one source batch ``x`` ``[N, K·D]`` (the starts are sorted once)."""
     N, K = x.shape[0], x.shape[-1] // dim_per_component
-    xr = x.float().reshape(-1, dim_per_component).contiguous()
-    yr = torch.stack([y.float() for y in ys]).reshape(len(ys), -1, dim_per_component)
+    xr = _wide(x).reshape(-1, dim_per_component).contiguous()
+    yr = torch.stack([_wide(y) for y in ys]).reshape(len(ys), -1, dim_per_component)
     return list(interval_union_length(xr, yr).reshape(len(ys), N, K).unbind(0))
 
 
@@ -337,7 +364,7 @@ class GoalConditionedGaussian(nn.Module):
         self.net = mlp(obs_dim + goal_dim, hidden, 2 * act_dim, zero_last=True)
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc, raw_scale = self.net(torch.cat([observation, goal], dim=-1)).float().chunk(2, dim=-1)
+        loc, raw_scale = _wide(self.net(torch.cat([observation, goal], dim=-1))).chunk(2, dim=-1)
         return loc, F.softplus(raw_scale) + 1e-4
 
 
@@ -413,6 +440,8 @@ class QRLLoss(LossModule):
         self.push_near_goals = int(opt_in(loss_cfg, "loss.push_near_goals"))
         self.autocast = autocast
         self._terms = torch.compile(self._compute_terms) if compile else self._compute_terms
+        self._critic_pass_fn = torch.compile(self._critic_pass) if compile else self._critic_pass
+        self._actor_pass_fn = torch.compile(self._actor_pass) if compile else self._actor_pass
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -450,10 +479,13 @@ class QRLLoss(LossModule):
         dynamics = self.dynamics_weight * 0.5 * (d_pf.square() + d_pb.square()).mean()
         metrics = {"lambda": lam, "violation": violation, "dist_local": d_local.mean(), "dist_random": d_rand.mean(),
                    "dist_dynamics": d_pf.mean(), "alpha": torch.sigmoid(critic.iqe.raw_alpha)}
-        return (push, constraint, dynamics), (z, p_next), metrics
+        return (push, constraint, dynamics), (z, z_next, p_next), metrics
 
     # -- actor terms -----------------------------------------------------------------------------------------------
-    def _actor_terms(self, s, s_next, g_future, a_data, critics_out):
+    def _actor_terms(self, s, s_next, g_future, a_data, critics_out, reproject_goals: bool = False):
+        """``critics_out``: per critic ``(z, z', h(z'))`` of this batch. ``reproject_goals``: project the goal
+        latents ``z'_{i-1}`` with the critic's projector as it is now (the official order, after the critic step)
+        instead of reusing ``h(z')`` from the critic pass."""
         B = s.shape[0]
         loc, scale = self.actor(torch.cat([s, s], 0), torch.cat([s_next.roll(1, 0), g_future], 0))
         # value goals: random states (Maze2D recipe); with ``actor_future_goals`` also the BC batch's future states
@@ -463,10 +495,15 @@ class QRLLoss(LossModule):
         loc_bc, scale_bc = loc[B:], scale[B:]
         action = torch.tanh(loc_pi + scale_pi * torch.randn_like(loc_pi))  # reparameterised tanh-Gaussian sample
         dists = []
-        for critic, (z, p_next) in zip(self.critics, critics_out):
+        for critic, (z, z_next, p_next) in zip(self.critics, critics_out):
             frozen_dyn = {n: v.detach() for n, v in critic.dynamics.named_parameters()}
             frozen_proj = {n: v.detach() for n, v in critic.projector.named_parameters()}
-            z_src, p_goal = z.detach(), p_next.detach().roll(1, 0)
+            z_src = z.detach()
+            if reproject_goals:
+                with torch.no_grad():
+                    p_goal = critic.projector(z_next.detach().roll(1, 0))
+            else:
+                p_goal = p_next.detach().roll(1, 0)
             if self.actor_future_goals:
                 with torch.no_grad():
                     p_future = critic.projector(critic.encoder(g_future))
@@ -480,7 +517,8 @@ class QRLLoss(LossModule):
         loss_bc = -self.bc_weight * log_prob.mean()
         return loss_actor, loss_bc, {"bc_log_prob": log_prob.mean(), "actor_std": scale[:B].mean()}
 
-    def _compute_terms(self, s, s_next, a, g_future):
+    def _critic_pass(self, s, s_next, a):
+        """Every critic's terms: ``(losses, metrics, latents)``, latents per critic ``(z, z', h(z'))``."""
         losses, metrics, latents = {}, {}, []
         with _autocast(s.device, self.autocast):
             near = self._near_goal_indices(s, s_next)
@@ -491,19 +529,54 @@ class QRLLoss(LossModule):
                 losses[f"loss_critic{k}_dynamics"] = dynamics
                 metrics.update({f"critic{k}/{n}": v.detach() for n, v in m.items()})
                 latents.append(lat)
-            loss_actor, loss_bc, m = self._actor_terms(s, s_next, g_future, a, latents)
-        losses["loss_actor"] = loss_actor
-        losses["loss_bc"] = loss_bc
-        metrics.update({f"actor/{n}": v.detach() for n, v in m.items()})
-        return losses, metrics
+        return losses, metrics, latents
+
+    def _actor_pass(self, s, s_next, a, g_future, latents, reproject_goals: bool):
+        """The actor's terms against the critics as they are now: ``(losses, metrics)``."""
+        with _autocast(s.device, self.autocast):
+            extra = {"reproject_goals": True} if reproject_goals else {}  # joint: the 5-argument call
+            loss_actor, loss_bc, m = self._actor_terms(s, s_next, g_future, a, latents, **extra)
+        return {"loss_actor": loss_actor, "loss_bc": loss_bc}, {f"actor/{n}": v.detach() for n, v in m.items()}
+
+    def _compute_terms(self, s, s_next, a, g_future):
+        losses, metrics, latents = self._critic_pass(s, s_next, a)
+        actor_losses, actor_metrics = self._actor_pass(s, s_next, a, g_future, latents, reproject_goals=False)
+        return {**losses, **actor_losses}, {**metrics, **actor_metrics}
+
+    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, ...]:
+        keys = self.tensor_keys
+        return (tensordict.get(keys.observation), tensordict.get(keys.next_observation),
+                tensordict.get(keys.action), tensordict.get(keys.goal))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = self.tensor_keys
-        losses, metrics = self._terms(
-            tensordict.get(keys.observation), tensordict.get(keys.next_observation),
-            tensordict.get(keys.action), tensordict.get(keys.goal),
-        )
+        """All terms at the current parameters (the joint order: the actor sees the critics of this forward)."""
+        losses, metrics = self._terms(*self._inputs(tensordict))
         return TensorDict({**losses, **metrics}, batch_size=[])
+
+    def official_step(self, tensordict: TensorDictBase, critic_optimizers: Sequence[torch.optim.Optimizer],
+                      actor_optimizer: torch.optim.Optimizer) -> tuple[TensorDictBase, list[str], torch.Tensor]:
+        """One gradient step in the official trainer's order (``QRLLosses.forward``): every critic's terms, their
+        backward and the critic and λ optimizers' steps; then the actor's terms against the *stepped* dynamics,
+        projector and α, with the latents ``z, z'`` of the critic pass (computed before the step, as the official
+        ``CriticBatchInfo`` keeps them), and the actor optimizer's step. Returns what ``bench.core.loop.update``
+        returns: ``(out, loss_keys, total)``; the critic losses in ``out`` are their values before the step.
+
+        The official code steps critic 0 before it computes critic 1's terms; the critics share no parameter, so
+        one backward over both critics' terms and then both steps is the same update."""
+        s, s_next, a, g_future = self._inputs(tensordict)
+        critic_losses, metrics, latents = self._critic_pass_fn(s, s_next, a)
+        for opt in critic_optimizers:
+            opt.zero_grad(set_to_none=True)
+        sum(critic_losses.values()).backward()
+        for opt in critic_optimizers:
+            opt.step()
+        actor_losses, actor_metrics = self._actor_pass_fn(s, s_next, a, g_future, latents, True)
+        actor_optimizer.zero_grad(set_to_none=True)
+        sum(actor_losses.values()).backward()
+        actor_optimizer.step()
+        losses = {k: v.detach() for k, v in {**critic_losses, **actor_losses}.items()}
+        out = TensorDict({**losses, **metrics, **actor_metrics}, batch_size=[])
+        return out, list(losses), sum(losses.values())
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -526,34 +599,35 @@ def opt_in(section: dict, dotted: str):
 PROFILES: dict[str, dict] = {
     "paper": {
         "train": {"steps": _PAPER_STEPS, "batch_size": 4096, "eval_every": 20_000, "log_every": 1000},
-        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
+        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99, "truncate": True}}},
         "model": {"num_critics": 2, "encoder_hidden": [1024, 1024, 1024], "latent_dim": 256, "projector_hidden": [1024, 1024],
                   "iqe_components": 64, "iqe_dim_per_component": 32, "dynamics_hidden": [1024, 1024, 1024],
                   "actor_hidden": [1024, 1024, 1024, 1024], "autocast": None, "compile": False},
         "optim": {"critic_lr": 5e-4, "lambda_lr": 1e-2, "actor_lr": 3e-5, "weight_decay": 0.0,
-                  "budget_reference_steps": None, "budget_scaled": []},
+                  "budget_reference_steps": None, "budget_scaled": [], "update_order": "official"},
         "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
                  "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.05, "bc_clip": 0.999},
     },
     "quick": {
         "train": {"steps": 20_000, "batch_size": 256, "eval_every": 5_000, "log_every": 250},
-        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
+        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99, "truncate": True}}},
         "model": {"num_critics": 2, "encoder_hidden": [128, 128, 128], "latent_dim": 64, "projector_hidden": [128, 128],
                   "iqe_components": 8, "iqe_dim_per_component": 16, "dynamics_hidden": [128, 128, 128],
                   "actor_hidden": [256, 256, 256], "autocast": None, "compile": False},
         "optim": {"critic_lr": 2e-3, "lambda_lr": 1e-2, "actor_lr": 1e-3, "weight_decay": 0.0,
-                  "budget_reference_steps": _PAPER_STEPS, "budget_scaled": ["lambda_lr"]},
+                  "budget_reference_steps": _PAPER_STEPS, "budget_scaled": ["lambda_lr"],
+                  "update_order": "official"},
         "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
                  "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.5, "bc_clip": 0.999},
     },
     "smoke": {
         "train": {"steps": 30, "batch_size": 64, "eval_every": 30, "log_every": 10},
-        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
+        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99, "truncate": True}}},
         "model": {"num_critics": 2, "encoder_hidden": [32], "latent_dim": 16, "projector_hidden": [32],
                   "iqe_components": 4, "iqe_dim_per_component": 8, "dynamics_hidden": [32],
                   "actor_hidden": [32], "autocast": None, "compile": False},
         "optim": {"critic_lr": 5e-4, "lambda_lr": 1e-2, "actor_lr": 3e-5, "weight_decay": 0.0,
-                  "budget_reference_steps": None, "budget_scaled": []},
+                  "budget_reference_steps": None, "budget_scaled": [], "update_order": "official"},
         "loss": {"softplus_beta": 0.01, "softplus_offset": 500.0, "epsilon": 0.25, "step_cost": 1.0,
                  "init_lambda": 0.01, "dynamics_weight": 1.0, "bc_weight": 0.05, "bc_clip": 0.999},
     },
@@ -620,4 +694,25 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
                 for opt in groups[name]:
                     for group in opt.param_groups:
                         group["lr"] = lrs[name] * factor
-    return Agent(loss_module=loss, optimizers=optimizers, policy=make_policy(loss.actor), on_step=on_step)
+    agent = Agent(loss_module=loss, optimizers=optimizers, policy=make_policy(loss.actor), on_step=on_step)
+    order = cfg["optim"].get("update_order", "joint")
+    if order not in UPDATE_ORDERS:
+        raise ValueError(f"optim.update_order: unknown order {order!r}; valid: {', '.join(UPDATE_ORDERS)}")
+    if order == "official":
+        agent.update = functools.partial(_official_update, agent)
+    return agent
+
+
+UPDATE_ORDERS = ("official", "joint")
+
+
+def _official_update(agent: Agent, batch: TensorDictBase):
+    """``Agent.update`` of ``optim.update_order = "official"``: :meth:`QRLLoss.official_step` with the agent's
+    optimizers as ``make_agent`` lists them (per critic model + λ, then the actor). Reads the agent's loss module and
+    optimizers at each call, so a replaced loss module that is no :class:`QRLLoss` fails here instead of being
+    silently stepped in another order (set ``agent.update = None`` for the loop's joint step)."""
+    if not isinstance(agent.loss_module, QRLLoss):
+        raise TypeError(f"optim.update_order='official' steps a QRLLoss, got {type(agent.loss_module).__name__}; "
+                        "set agent.update = None for the loop's joint step")
+    *critic_opts, actor_opt = agent.optimizers
+    return agent.loss_module.official_step(batch, critic_opts, actor_opt)

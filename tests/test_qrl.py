@@ -517,7 +517,9 @@ def test_profiles_paper_is_published_and_quick_budget_rule():
     for name in ("paper", "quick", "smoke"):
         prof = qrl.PROFILES[name]
         assert {"train", "sampler", "model", "optim", "loss"} <= set(prof)
-        assert prof["sampler"]["goals"] == {"goal": {"kind": "future", "gamma": 0.99}}
+        # the authors' future-goal law (quasimetric_rl/data/base.py, Dataset.__getitem__): geometric, restricted to
+        # the episode's rest and renormalised
+        assert prof["sampler"]["goals"] == {"goal": {"kind": "future", "gamma": 0.99, "truncate": True}}
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -651,3 +653,111 @@ def test_qrl_smoke_run_beats_random(umaze_name, tmp_path: Path):
     rand = evaluate.evaluate(evaluate.random_policy(0), "umaze", "multi_goal", 100, seed=cfg["eval"]["seed"])
     assert trained > rand["normalized_d4rl"] + 2 * (rec["metrics"]["multi_goal"]["normalized_d4rl_se"]
                                                      + rand["normalized_d4rl_se"]), (trained, rand)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# update order: the official trainer steps the critics before it builds the actor loss
+# ----------------------------------------------------------------------------------------------------------------------
+
+def _hand_critic_step(critics, batch, loss_cfg: dict, lrs: dict) -> None:
+    """One descent–ascent step of each critic, written out: push + λ·violation + dynamics for the critic's model
+    (λ held), −λ·violation for λ_raw (violation held); torch's default AdamW (not the fused one the agent uses)."""
+    s, s_next, a = batch["observation"], batch["next", "observation"], batch["action"]
+    beta, offset, eps = loss_cfg["softplus_beta"], loss_cfg["softplus_offset"], loss_cfg["epsilon"]
+    for critic in critics:
+        model = torch.optim.AdamW(critic.model_parameters(), lr=lrs["critic_lr"], weight_decay=0.0)
+        dual = torch.optim.AdamW([critic.raw_lagrange], lr=lrs["lambda_lr"], weight_decay=0.0)
+        h, iqe = critic.projector, critic.iqe
+        z, z_next = critic.encoder(s), critic.encoder(s_next)
+        push = torch.nn.functional.softplus(offset - iqe(h(z), h(z_next.roll(1, 0))), beta=beta).mean()
+        violation = (iqe(h(z), h(z_next)) - loss_cfg["step_cost"]).relu().square().mean() - eps**2
+        z_pred = z + critic.dynamics(torch.cat([z, a], -1))
+        dyn = 0.5 * (iqe(h(z_pred), h(z_next)).square() + iqe(h(z_next), h(z_pred)).square()).mean()
+        lam = critic.lagrange_multiplier()
+        model.zero_grad()
+        dual.zero_grad()
+        (push + lam.detach() * violation + loss_cfg["dynamics_weight"] * dyn - lam * violation.detach()).backward()
+        model.step()
+        dual.step()
+
+
+def _hand_actor_grad(actor, critics, latents, batch, xi, loss_cfg: dict) -> list[torch.Tensor]:
+    """The actor's gradient against ``critics`` as given, with the latents ``(z, z')`` given: the pessimistic
+    distance from ẑ' = z + T([z, tanh(μ + σξ)]) to the random goal z'_{i−1}, plus BC on the future goals."""
+    s, s_next, a, g = batch["observation"], batch["next", "observation"], batch["action"], batch["goal"]
+    loc, scale = actor(s, s_next.roll(1, 0))
+    action = torch.tanh(loc + scale * xi)
+    dists = []
+    for critic, (z, z_next) in zip(critics, latents):
+        z_pred = z + critic.dynamics(torch.cat([z, action], -1))
+        dists.append(critic.iqe(critic.projector(z_pred), critic.projector(z_next.roll(1, 0))))
+    loc_bc, scale_bc = actor(s, g)
+    bc = qrl.clipped_tanh_normal_log_prob(loc_bc, scale_bc, a, loss_cfg["bc_clip"]).mean()
+    loss = torch.stack(dists, -1).amax(-1).mean() - loss_cfg["bc_weight"] * bc
+    return list(torch.autograd.grad(loss, list(actor.parameters())))
+
+
+def test_official_update_order_actor_sees_the_stepped_critics():
+    """``optim.update_order = "official"``: the actor's gradient equals one computed by hand against the critics
+    after their step (latents from before it), in float64 with the same weights and batch; the joint order's equals
+    the hand gradient against the critics before the step, and the two orders differ."""
+    torch.manual_seed(0)
+    warm = qrl.make_agent(_smoke_cfg(), 4, 4, 2, "cpu")
+    for i in range(5):  # the dynamics' last layer starts at zero, so the value term has no action gradient yet
+        _step(warm, _batch(seed=10 + i))
+    state = copy.deepcopy(warm.loss_module.state_dict())
+
+    def agent_with(order: str):
+        cfg = _smoke_cfg()
+        cfg["optim"]["update_order"] = order
+        agent = qrl.make_agent(cfg, 4, 4, 2, "cpu")
+        agent.loss_module.load_state_dict(state)
+        agent.loss_module.double()  # the optimizers hold the same Parameter objects
+        return agent, cfg
+
+    batch = _batch(seed=1).apply(lambda t: t.double())
+    grads, stepped = {}, {}
+    for order in ("official", "joint"):
+        agent, cfg = agent_with(order)
+        assert (agent.update is not None) == (order == "official")
+        before = copy.deepcopy(agent.loss_module)
+        torch.manual_seed(7)  # the actor's reparameterisation noise is the step's only random draw
+        _step(agent, batch)
+        grads[order] = [p.grad.clone() for p in agent.loss_module.actor.parameters()]
+        stepped[order] = agent.loss_module.critics
+    assert all(g.dtype == torch.float64 for g in grads["official"])
+    lc, lrs = cfg["loss"], qrl.effective_lrs(cfg)
+    with torch.no_grad():
+        latents = [(c.encoder(batch["observation"]), c.encoder(batch["next", "observation"])) for c in before.critics]
+    torch.manual_seed(7)
+    xi = torch.randn(batch.shape[0], 2, dtype=torch.float64)
+    after = copy.deepcopy(before.critics)
+    _hand_critic_step(after, batch, lc, lrs)
+    for mine, hand in zip(stepped["official"].parameters(), after.parameters()):  # the critic step itself
+        torch.testing.assert_close(mine, hand, rtol=1e-12, atol=1e-14)
+    for p in list(after.parameters()) + list(before.critics.parameters()):
+        p.requires_grad_(False)
+    hand_new = _hand_actor_grad(before.actor, after, latents, batch, xi, lc)
+    hand_old = _hand_actor_grad(before.actor, before.critics, latents, batch, xi, lc)
+
+    def rel(x, y):
+        return (torch.cat([a.flatten() - b.flatten() for a, b in zip(x, y)]).norm()
+                / torch.cat([b.flatten() for b in y]).norm()).item()
+
+    print(f"official vs hand (stepped critics) {rel(grads['official'], hand_new):.1e}; joint vs hand (critics "
+          f"before the step) {rel(grads['joint'], hand_old):.1e}; "
+          f"official vs joint {rel(grads['official'], grads['joint']):.1e}")
+    for mine, hand in zip(grads["official"], hand_new):
+        torch.testing.assert_close(mine, hand, rtol=1e-10, atol=1e-12)
+    for mine, hand in zip(grads["joint"], hand_old):
+        torch.testing.assert_close(mine, hand, rtol=1e-10, atol=1e-12)
+    assert rel(grads["official"], grads["joint"]) > 1e-3
+
+
+def test_update_order_is_checked_and_profiles_use_the_official_order():
+    cfg = _smoke_cfg()
+    cfg["optim"]["update_order"] = "sequential"
+    with pytest.raises(ValueError, match="optim.update_order: unknown order 'sequential'; valid: official, joint"):
+        qrl.make_agent(cfg, 4, 4, 2, "cpu")
+    for name in ("paper", "quick", "smoke"):
+        assert qrl.PROFILES[name]["optim"]["update_order"] == "official"

@@ -14,7 +14,8 @@ class Agent:
     """What `algos.<name>.make_agent` returns (contract in docs/interfaces.md).
 
     The loop sums every ``loss_*`` entry of ``loss_module(batch)``, back-propagates once, steps every optimizer, then
-    every target updater, then calls ``on_step(step)``.
+    every target updater, then calls ``on_step(step)``. An agent with its own step (``update(batch)``, returning what
+    ``bench.core.loop.update`` returns) replaces that step (e.g. QRL's official order).
     """
 
     loss_module: LossModule
@@ -22,6 +23,7 @@ class Agent:
     policy: TensorDictModule | None = None  # None for a trained part that does not act (e.g. a representation)
     target_updaters: list = field(default_factory=list)
     on_step: Callable[[int], None] | None = None
+    update: Callable[[object], tuple] | None = None  # the agent's own gradient step, used by loop.update when set
 
     def state_dict(self) -> dict:
         return {

@@ -88,7 +88,10 @@ def make_logger(backend: str, name: str, log_dir: str | Path, config: dict | Non
 def update(agent, batch):
     """One gradient step: sum the ``loss_*`` terms, one backward, every optimizer, every target updater.
 
-    Returns ``(out, loss_keys, total)`` (the loss module's TensorDict, the summed keys, the summed loss)."""
+    Returns ``(out, loss_keys, total)`` (the loss module's TensorDict, the summed keys, the summed loss). An agent
+    with its own step (``agent.update``) takes it instead."""
+    if agent.update is not None:
+        return agent.update(batch)
     out = agent.loss_module(batch)
     loss_keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
     total = sum(out.get(k) for k in loss_keys)
