@@ -10,6 +10,7 @@ from pathlib import Path
 def _cmd_build(args) -> int:
     from bench.core.config import check_profile
     from bench.tasks.maze2d import datasets
+    from bench.tasks.maze2d.mazes import get_maze
 
     mazes = args.maze or ["umaze", "medium", "large"]
     for maze in mazes:
@@ -21,7 +22,7 @@ def _cmd_build(args) -> int:
                 print(f"{name}: already built (use --force to rebuild)")
                 continue
             print(f"{name} {reason}: building it")
-        manifest = datasets.build(maze, size, args.seed, root=args.root, force=True,
+        manifest = datasets.build(get_maze(maze), size, args.seed, root=args.root, force=True,
                                   reference_episodes=args.reference_episodes)
         print(f"{name}: {manifest['episodes']} episodes, {manifest['generation_steps_per_s']:.0f} steps/s, "
               f"local refs {manifest['reference_scores']['local']['min']:.1f} / "

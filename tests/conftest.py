@@ -27,8 +27,9 @@ def datasets_root(tmp_path_factory):
 @pytest.fixture(scope="session")
 def umaze_name(datasets_root):
     from bench.tasks.maze2d import datasets
+    from bench.tasks.maze2d.mazes import get_maze
 
-    datasets.build("umaze", SMOKE_SIZE, seed=0, root=datasets_root, reference_episodes=20, force=True, quiet=True)
+    datasets.build(get_maze("umaze"), SMOKE_SIZE, seed=0, root=datasets_root, reference_episodes=20, force=True, quiet=True)
     return datasets.dataset_name("umaze", SMOKE_SIZE, 0)
 
 

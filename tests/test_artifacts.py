@@ -18,6 +18,7 @@ import torch
 from bench.core import artifacts
 from bench.core.artifacts import ArtifactError
 from bench.tasks.maze2d import datasets
+from bench.tasks.maze2d.mazes import get_maze
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE, SEED = 2000, 0
@@ -133,7 +134,7 @@ def test_publish_removes_the_old_manifest_first(tmp_path, monkeypatch):
 def clean(tmp_path_factory):
     """A clean build of the small umaze dataset: its root and its loaded flat arrays."""
     root = tmp_path_factory.mktemp("clean")
-    datasets.build("umaze", SIZE, seed=SEED, root=root, reference_episodes=2, quiet=True)
+    datasets.build(get_maze("umaze"), SIZE, seed=SEED, root=root, reference_episodes=2, quiet=True)
     return root, datasets.load(NAME, root=root)
 
 

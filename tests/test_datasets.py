@@ -12,9 +12,9 @@ from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, get_maze
 
 
 def test_same_seed_same_bytes_other_seed_other_data(tmp_path):
-    a = datasets.build("medium", 4000, seed=3, root=tmp_path / "a", reference_episodes=4, quiet=True)
-    b = datasets.build("medium", 4000, seed=3, root=tmp_path / "b", reference_episodes=4, quiet=True)
-    c = datasets.build("medium", 4000, seed=4, root=tmp_path / "c", reference_episodes=4, quiet=True)
+    a = datasets.build(get_maze("medium"), 4000, seed=3, root=tmp_path / "a", reference_episodes=4, quiet=True)
+    b = datasets.build(get_maze("medium"), 4000, seed=3, root=tmp_path / "b", reference_episodes=4, quiet=True)
+    c = datasets.build(get_maze("medium"), 4000, seed=4, root=tmp_path / "c", reference_episodes=4, quiet=True)
     assert a["file_sha256"] == b["file_sha256"] and a["flat_sha256"] == b["flat_sha256"]
     name = datasets.dataset_name("medium", 4000, 3)
     files = [p / "gcrl" / f"{name}-v0" / "data" / "main_data.hdf5" for p in (tmp_path / "a", tmp_path / "b")]
@@ -89,7 +89,7 @@ def test_cache_reload_equals_first_load(umaze_data, umaze_name, datasets_root):
 
 
 def test_corrupt_file_is_refused(tmp_path):
-    datasets.build("umaze", 2000, seed=0, root=tmp_path, reference_episodes=2, quiet=True)
+    datasets.build(get_maze("umaze"), 2000, seed=0, root=tmp_path, reference_episodes=2, quiet=True)
     name = datasets.dataset_name("umaze", 2000, 0)
     path = tmp_path / "gcrl" / f"{name}-v0" / "data" / "main_data.hdf5"
     (tmp_path / "cache" / name / "source.json").unlink()  # force a read of the file
@@ -102,7 +102,7 @@ def test_corrupt_file_is_refused(tmp_path):
 
 
 def test_tampered_cache_is_rebuilt_from_the_verified_file(tmp_path):
-    datasets.build("umaze", 2000, seed=0, root=tmp_path, reference_episodes=2, quiet=True)
+    datasets.build(get_maze("umaze"), 2000, seed=0, root=tmp_path, reference_episodes=2, quiet=True)
     name = datasets.dataset_name("umaze", 2000, 0)
     clean = datasets.load(name, root=tmp_path)
     cached = datasets.TensorDict.load_memmap(tmp_path / "cache" / name)

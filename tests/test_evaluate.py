@@ -20,16 +20,17 @@ ANCHORS = {
 @pytest.mark.parametrize("maze,protocol", sorted(ANCHORS))
 def test_protocol_anchors(maze, protocol):
     key = "success" if protocol == "ogbench_tasks" else "normalized_d4rl"
-    expert = evaluate.evaluate(evaluate.expert_policy(maze), maze, protocol, 20, seed=0)
-    random = evaluate.evaluate(evaluate.random_policy(0), maze, protocol, 20, seed=0)
+    spec = get_maze(maze)
+    expert = evaluate.evaluate(evaluate.expert_policy(spec), spec, protocol, 20, seed=0)
+    random = evaluate.evaluate(evaluate.random_policy(0), spec, protocol, 20, seed=0)
     assert expert[key] >= ANCHORS[maze, protocol], expert[key]
     assert random[key] <= 15, random[key]
     assert expert["episodes"] == random["episodes"] >= 20
 
 
 def test_env_specs_and_tasks():
-    env = PointMazeBatchEnv("medium", 3, seed=1)
     maze = get_maze("medium")
+    env = PointMazeBatchEnv(maze, 3, seed=1)
     tasks = [Task((6, 6)), Task((1, 1), reset_cell=(6, 1)), Task((2, 5), goal_xy=(1.55, 1.45))]
     env.set_tasks(tasks)
     check_env_specs(env)
@@ -54,9 +55,9 @@ def test_normalized_score_formula():
 @pytest.mark.parametrize("protocol", ["single_goal", "multi_goal"])
 def test_chunked_batches_run_the_same_episodes(monkeypatch, protocol):
     policy = evaluate.as_policy(_Towards())  # deterministic, so equal tasks give equal returns
-    first = evaluate.evaluate(policy, "medium", protocol, 12, seed=5)
+    first = evaluate.evaluate(policy, get_maze("medium"), protocol, 12, seed=5)
     monkeypatch.setattr(evaluate, "MAX_BATCH", 5)  # the same 12 episodes, stepped 5 at a time
-    second = evaluate.evaluate(policy, "medium", protocol, 12, seed=5)
+    second = evaluate.evaluate(policy, get_maze("medium"), protocol, 12, seed=5)
     assert first["episodes"] == second["episodes"] == 12
     assert first["episode_returns"] == second["episode_returns"]
     assert len(set(first["episode_returns"])) > 1  # the episodes really differ from one another
@@ -64,15 +65,15 @@ def test_chunked_batches_run_the_same_episodes(monkeypatch, protocol):
 
 def test_unknown_protocol_is_rejected():
     with pytest.raises(ValueError, match="valid: single_goal, multi_goal, ogbench_tasks"):
-        evaluate.evaluate(evaluate.random_policy(), "umaze", "multigoal", 2)
+        evaluate.evaluate(evaluate.random_policy(), get_maze("umaze"), "multigoal", 2)
     with pytest.raises(ValueError, match="only medium and large"):
-        evaluate.evaluate(evaluate.random_policy(), "umaze", "ogbench_tasks", 2)
+        evaluate.evaluate(evaluate.random_policy(), get_maze("umaze"), "ogbench_tasks", 2)
 
 
 def test_deterministic_policy_gets_deterministic_returns():
     policy = evaluate.as_policy(_Towards())
-    a = evaluate.evaluate(policy, "umaze", "single_goal", 6, seed=2)
-    b = evaluate.evaluate(policy, "umaze", "single_goal", 6, seed=2)
+    a = evaluate.evaluate(policy, get_maze("umaze"), "single_goal", 6, seed=2)
+    b = evaluate.evaluate(policy, get_maze("umaze"), "single_goal", 6, seed=2)
     assert a["episode_returns"] == b["episode_returns"]
 
 

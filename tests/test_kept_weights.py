@@ -84,10 +84,11 @@ def test_a_finished_run_draws_its_episodes_and_bench_rollouts_redraws_them(finis
 
 def test_paths_are_the_first_episodes_of_the_evaluation(finished_run):
     from bench.tasks.maze2d import evaluate
+    from bench.tasks.maze2d.mazes import get_maze
 
     path, record = finished_run
     agent, _ = maze2d.load_agent(path)
     cfg = record["config"]
-    drawn = evaluate.paths(agent.policy, "umaze", "single_goal", 3, seed=cfg["eval"]["seed"])
+    drawn = evaluate.paths(agent.policy, get_maze("umaze"), "single_goal", 3, seed=cfg["eval"]["seed"])
     assert drawn["paths"].shape == (3, 301, 2) and drawn["goals"].shape == (3, 2)
     assert drawn["returns"].tolist() == record["metrics"]["single_goal"]["episode_returns"][:3]

@@ -20,7 +20,7 @@ UMAZE = get_maze("umaze")
 
 @pytest.fixture(scope="module")
 def sim():
-    simulator = PointMazeSimulator("umaze")
+    simulator = PointMazeSimulator(UMAZE)
     yield simulator
     simulator.close()
 
@@ -41,13 +41,13 @@ class Greedy(torch.nn.Module):
 
 
 def mppi_policy(sim, cost: str, samples: int, horizon: int, seed: int = 0) -> PlannerPolicy:
-    planner = MPPIPlanner(sim.model_fn, make_cost(cost, "umaze"), horizon=horizon, samples=samples, temperature=1.0,
+    planner = MPPIPlanner(sim.model_fn, make_cost(cost, UMAZE), horizon=horizon, samples=samples, temperature=1.0,
                           noise_std=0.5, iterations=1, generator=torch.Generator().manual_seed(seed))
     return PlannerPolicy(planner)
 
 
 def test_rollout_reproduces_the_gymnasium_env(sim):
-    env = make_env("umaze", continuing_task=True, reset_target=False).unwrapped
+    env = make_env(UMAZE, continuing_task=True, reset_target=False).unwrapped
     obs, _ = env.reset(seed=3, options={"goal_cell": np.array((1, 1)), "reset_cell": np.array((3, 1))})
     actions = np.random.default_rng(0).uniform(-1.5, 1.5, size=(50, 2))  # beyond the box: the env clips
     actions[:25] = (-1.0, 1.0)  # into the corner: wall contacts and the 5 m/s velocity clip
@@ -67,10 +67,10 @@ def test_rollout_reproduces_the_gymnasium_env(sim):
 
 
 def test_geodesic_cost_matches_the_cell_bfs():
-    cost = GeodesicCost("umaze")
+    cost = GeodesicCost(UMAZE)
     rng = np.random.default_rng(0)
     a, b = rng.uniform(-2.5, 2.5, (400, 2)), rng.uniform(-1.5, 1.5, (400, 2))
-    reference = geodesic_distance("umaze", a, b)
+    reference = geodesic_distance(UMAZE, a, b)
     mine = cost.geodesic(torch.as_tensor(a), torch.as_tensor(b)).numpy()
     open_ = reference >= 0
     assert open_.sum() > 50  # 83 of the 400 pairs have both ends in open cells
@@ -100,14 +100,14 @@ def test_planner_weights_shift_and_determinism():
 
 def test_profiles_have_the_planner_knobs():
     for name in ("paper", "quick", "smoke"):
-        assert set(PROFILES[name]["planner"]) == {"horizon", "samples", "temperature", "noise_std", "iterations",
-                                                  "cost"}
+        assert set(PROFILES[name]["planner"]) == {"model", "horizon", "samples", "temperature", "noise_std",
+                                                  "iterations", "cost"}
 
 
 def test_mppi_reaches_a_goal_in_an_open_stretch(sim):
     """umaze's bottom corridor, (3, 1) → (3, 3): a dense distance cost suffices."""
     tasks = [Task((3, 3), reset_cell=(3, 1), goal_xy=tuple(UMAZE.cell_to_xy((3, 3))))]
-    result = run_planner_episodes(mppi_policy(sim, "distance", samples=16, horizon=16), "umaze", tasks, seed=0)
+    result = run_planner_episodes(mppi_policy(sim, "distance", samples=16, horizon=16), UMAZE, tasks, seed=0)
     assert result["successes"].all()
     # measured 220 / 225 / 221 (generator seeds 0 / 1 / 2): there within ~80 of the 300 steps, then held;
     # the greedy controller scores 256 here (no wall in the way)
@@ -118,11 +118,11 @@ def test_mppi_goes_around_the_wall_where_greedy_fails(sim):
     """umaze (3, 1) → (1, 1): the inner wall lies between. Straight-line control and a wall-blind cost stall at the
     wall; MPPI with the cell-geodesic cost goes around."""
     tasks = [Task((1, 1), reset_cell=(3, 1), goal_xy=tuple(UMAZE.cell_to_xy((1, 1))))]
-    greedy = run_episodes(as_policy(Greedy()), "umaze", tasks, seed=0)
+    greedy = run_episodes(as_policy(Greedy()), UMAZE, tasks, seed=0)
     assert not greedy["successes"].any()
-    blind = run_planner_episodes(mppi_policy(sim, "distance", samples=16, horizon=16), "umaze", tasks, seed=0)
+    blind = run_planner_episodes(mppi_policy(sim, "distance", samples=16, horizon=16), UMAZE, tasks, seed=0)
     assert not blind["successes"].any()
-    oracle = run_planner_episodes(mppi_policy(sim, "geodesic", samples=16, horizon=16), "umaze", tasks, seed=0)
+    oracle = run_planner_episodes(mppi_policy(sim, "geodesic", samples=16, horizon=16), UMAZE, tasks, seed=0)
     assert oracle["successes"].all()
     assert oracle["returns"][0] > 80  # measured 106 / 125 / 121 (generator seeds 0 / 1 / 2); both others 0
 
@@ -131,9 +131,9 @@ def test_oracle_mppi_solves_umaze_single_goal_like_the_expert(sim):
     """D4RL single-goal on umaze, 3 far starts (seed 9: the greedy controller scores 0 on all three); MPPI with the
     geodesic cost at K = 32, H = 24 against the noise-free expert on the same starts."""
     tasks = [Task(UMAZE.eval_goal_cell)] * 3
-    expert = run_episodes(expert_policy("umaze"), "umaze", tasks, seed=9)["returns"]
-    greedy = run_episodes(as_policy(Greedy()), "umaze", tasks, seed=9)["returns"]
-    mppi = run_planner_episodes(mppi_policy(sim, "geodesic", samples=32, horizon=24), "umaze", tasks, seed=9)["returns"]
+    expert = run_episodes(expert_policy(UMAZE), UMAZE, tasks, seed=9)["returns"]
+    greedy = run_episodes(as_policy(Greedy()), UMAZE, tasks, seed=9)["returns"]
+    mppi = run_planner_episodes(mppi_policy(sim, "geodesic", samples=32, horizon=24), UMAZE, tasks, seed=9)["returns"]
     assert greedy.max() == 0
     # measured: expert 152.0, MPPI 172.0 (generator seed 0) / 165.3 (seed 1)
     assert mppi.mean() >= 0.9 * expert.mean()

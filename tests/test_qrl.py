@@ -628,7 +628,7 @@ def test_learned_distance_tracks_maze_geodesic(umaze_data):
     j = torch.randint(0, obs.shape[0], (2000,), generator=g)
     with torch.no_grad():
         d = critic.distance(obs[i], obs[j]).numpy()
-    geo = mazes.geodesic_distance("umaze", obs[i, :2].numpy(), obs[j, :2].numpy())
+    geo = mazes.geodesic_distance(mazes.get_maze("umaze"), obs[i, :2].numpy(), obs[j, :2].numpy())
     rho = spearmanr(d, geo).statistic
     print(f"umaze critic-only: Spearman(d, geodesic) = {rho:.3f}")
     assert rho >= 0.85, rho  # measured 0.899 (seed 0, 800 steps, 30k-step umaze)
@@ -650,7 +650,8 @@ def test_qrl_smoke_run_beats_random(umaze_name, tmp_path: Path):
     se = rec["metrics"]["multi_goal"]["normalized_d4rl_se"] + rec0["metrics"]["multi_goal"]["normalized_d4rl_se"]
     assert trained > untrained + 2 * se, (trained, untrained, se)
     from bench.tasks.maze2d import evaluate
-    rand = evaluate.evaluate(evaluate.random_policy(0), "umaze", "multi_goal", 100, seed=cfg["eval"]["seed"])
+    from bench.tasks.maze2d.mazes import get_maze
+    rand = evaluate.evaluate(evaluate.random_policy(0), get_maze("umaze"), "multi_goal", 100, seed=cfg["eval"]["seed"])
     assert trained > rand["normalized_d4rl"] + 2 * (rec["metrics"]["multi_goal"]["normalized_d4rl_se"]
                                                      + rand["normalized_d4rl_se"]), (trained, rand)
 

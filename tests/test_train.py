@@ -6,6 +6,7 @@ import pytest
 import algos
 from bench.experiments import maze2d
 from bench.tasks.maze2d import evaluate
+from bench.tasks.maze2d.mazes import get_maze
 from bench.experiments import maze2d as train
 
 
@@ -17,7 +18,7 @@ def test_gcbc_beats_random(umaze_name, tmp_path):
     cfg = _cfg(["train.steps=1500", "eval.episodes=40", "eval.protocols=[\"multi_goal\"]"])
     record = train.run(cfg, tmp_path / "gcbc.json", quiet=True)
     assert record["status"] == "ok"
-    random = evaluate.evaluate(evaluate.random_policy(0), "umaze", "multi_goal", 40, seed=cfg["eval"]["seed"])
+    random = evaluate.evaluate(evaluate.random_policy(0), get_maze("umaze"), "multi_goal", 40, seed=cfg["eval"]["seed"])
     gcbc = record["metrics"]["multi_goal"]["normalized_d4rl"]
     # measured: GCBC ≈ 60-90 after 1.5k smoke steps, random ≈ -5 on the same 40 tasks
     assert gcbc > random["normalized_d4rl"] + 30, (gcbc, random["normalized_d4rl"])

@@ -23,7 +23,7 @@ from bench.core.config import ConfigError, apply_override, check_profile, check_
 from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, read_record, write_record
 from bench.tasks.maze2d import datasets, evaluate, pictures
 from bench.tasks.maze2d.datasets import PROFILE_SIZES
-from bench.tasks.maze2d.mazes import MAZES, get_maze
+from bench.tasks.maze2d.mazes import MAZES, Maze, get_maze
 from bench.tasks.maze2d.replay import GoalConditionedSampler
 
 
@@ -109,9 +109,8 @@ def validate(cfg: dict) -> None:
         raise ConfigError(f"logger.backend={cfg['logger']['backend']}: valid: {', '.join(loop.LOGGERS)}")
 
 
-def resolve_goal_specs(cfg: dict) -> dict[str, dict]:
+def resolve_goal_specs(cfg: dict, maze: Maze) -> dict[str, dict]:
     """``{"kind": "eval_goal"}`` becomes the maze's fixed single-goal xy."""
-    maze = get_maze(cfg["maze"])
     goals = {}
     for name, spec in cfg["sampler"]["goals"].items():
         if spec.get("kind") == "eval_goal":
@@ -120,11 +119,11 @@ def resolve_goal_specs(cfg: dict) -> dict[str, dict]:
     return goals
 
 
-def evaluate_all(policy, cfg: dict, episodes: int, local_ref: dict, device) -> dict:
+def evaluate_all(policy, cfg: dict, maze: Maze, episodes: int, local_ref: dict, device) -> dict:
     policy.eval()
     metrics = {}
     for protocol in cfg["eval"]["protocols"]:
-        metrics[protocol] = evaluate.evaluate(policy, cfg["maze"], protocol, episodes, seed=cfg["eval"]["seed"],
+        metrics[protocol] = evaluate.evaluate(policy, maze, protocol, episodes, seed=cfg["eval"]["seed"],
                                               local_ref=local_ref, device=device)
     policy.train()
     return metrics
@@ -149,6 +148,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     torch.set_num_threads(int(cfg["threads"]))
     loop.seed_everything(cfg["seed"])
     started = time.perf_counter()
+    maze = get_maze(cfg["maze"])  # resolved once: everything below is handed the Maze (the record keeps its name)
 
     name = datasets.dataset_name(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]))
     data = datasets.load(name, device=device, root=cfg["dataset"]["root"])
@@ -158,11 +158,11 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     module, _ = algos.get(cfg["algo"])
     if getattr(module, "PLANNER", False):
         del data
-        return run_planner(cfg, module, record_path, name, manifest, started, quiet)
+        return run_planner(cfg, module, maze, record_path, name, manifest, started, quiet)
     obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
     agent = module.make_agent(cfg, obs_dim, obs_dim, act_dim, device)
     train = cfg["train"]
-    sampler = GoalConditionedSampler(data, resolve_goal_specs(cfg), train["batch_size"], seed=cfg["seed"],
+    sampler = GoalConditionedSampler(data, resolve_goal_specs(cfg, maze), train["batch_size"], seed=cfg["seed"],
                                      success_radius=cfg["sampler"]["success_radius"], device=device)
     del data
 
@@ -183,14 +183,14 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
         curve, record["resumed_from_step"] = loop.train(
             agent, sampler.sample, steps, label=f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}",
             log_every=int(train["log_every"]), eval_every=int(train["eval_every"]), checkpoint=checkpoint,
-            evaluate=lambda step: _curve_point(evaluate_all(agent.policy, cfg, cfg["eval"]["curve_episodes"], local_ref,
-                                                            device)),
+            evaluate=lambda step: _curve_point(evaluate_all(agent.policy, cfg, maze, cfg["eval"]["curve_episodes"],
+                                                            local_ref, device)),
             logger=logger, quiet=quiet)
         record["curve"] = curve
         if not quiet:
             print(f"{label}: evaluating ({', '.join(cfg['eval']['protocols'])}; {cfg['eval']['episodes']} episodes "
                   "each)", file=sys.stderr)
-        record["metrics"] = evaluate_all(agent.policy, cfg, cfg["eval"]["episodes"], local_ref, device)
+        record["metrics"] = evaluate_all(agent.policy, cfg, maze, cfg["eval"]["episodes"], local_ref, device)
         record["curve"].append({"step": steps, **_curve_point(record["metrics"])})
         record["status"] = "ok"
         record["train_steps_done"] = steps
@@ -202,7 +202,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     record["wall_time_s"] = time.perf_counter() - started
     if record["status"] == "ok":  # the weights first: the record that names their checksum is the manifest
         record["weights"] = save_weights(agent, cfg, (obs_dim, obs_dim, act_dim), record_path)
-        picture = rollouts_picture(agent.policy, cfg, record_path.with_name(record_path.stem + ".rollouts.png"))
+        picture = rollouts_picture(agent.policy, cfg, maze, record_path.with_name(record_path.stem + ".rollouts.png"))
         record["pictures"] = {"rollouts": picture.name}
     write_record(record_path, record)
     if record["status"] == "ok":
@@ -211,7 +211,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------ planners
-def planner_policy(cfg: dict, module):
+def planner_policy(cfg: dict, module, maze: Maze):
     """A planner method (``PLANNER = True`` in its module) as a policy: its model and cost built here from the
     task (``planner.model`` = ``simulator``: the ground-truth MuJoCo dynamics; ``planner.cost`` by name), the
     planner itself from the method's ``make_planner``."""
@@ -222,8 +222,8 @@ def planner_policy(cfg: dict, module):
     p = cfg["planner"]
     generator = torch.Generator().manual_seed(int(cfg["seed"]))
     if p["model"] == "simulator":
-        sim = simulator.PointMazeSimulator(cfg["maze"])
-        model, cost = sim.model_fn, simulator.make_cost(p["cost"], cfg["maze"])
+        sim = simulator.PointMazeSimulator(maze)
+        model, cost = sim.model_fn, simulator.make_cost(p["cost"], maze)
     elif p["model"] == "qrl":
         value = module.QRLValue(needed_agent(cfg, "qrl").loss_module)
         if p["cost"] != "qrl":
@@ -253,11 +253,11 @@ def needed_agent(cfg: dict, dependency: str):
     return agent
 
 
-def run_planner(cfg: dict, module, record_path: Path, name: str, manifest: dict, started: float,
+def run_planner(cfg: dict, module, maze: Maze, record_path: Path, name: str, manifest: dict, started: float,
                 quiet: bool) -> dict:
     """A planner's run: nothing to train; every protocol evaluated with the planner acting; the record and its
     picture (no weights: the model is the simulator)."""
-    policy = planner_policy(cfg, module)
+    policy = planner_policy(cfg, module, maze)
     if not quiet:
         print(f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}: planning ({', '.join(cfg['eval']['protocols'])}; "
               f"{cfg['eval']['episodes']} episodes each)", file=sys.stderr)
@@ -268,9 +268,9 @@ def run_planner(cfg: dict, module, record_path: Path, name: str, manifest: dict,
               "versions": package_versions(), "device": loop.device_description(cfg["device"]),
               "threads": int(cfg["threads"]), "resumed_from_step": 0, "train_steps_done": 0}
     eval_started = time.perf_counter()
-    record["metrics"] = evaluate_all(policy, cfg, int(cfg["eval"]["episodes"]), local_ref, cfg["device"])
+    record["metrics"] = evaluate_all(policy, cfg, maze, int(cfg["eval"]["episodes"]), local_ref, cfg["device"])
     record["eval_s"] = time.perf_counter() - eval_started
-    picture = rollouts_picture(policy, cfg, record_path.with_name(record_path.stem + ".rollouts.png"))
+    picture = rollouts_picture(policy, cfg, maze, record_path.with_name(record_path.stem + ".rollouts.png"))
     record["pictures"] = {"rollouts": picture.name}
     record["wall_time_s"] = time.perf_counter() - started
     write_record(record_path, record)
@@ -296,16 +296,16 @@ def save_weights(agent, cfg: dict, dims: tuple[int, int, int], record_path: str 
 PICTURE_EPISODES = 4  # episodes drawn per protocol
 
 
-def rollouts_picture(policy, cfg: dict, out: str | Path, episodes: int = PICTURE_EPISODES) -> Path:
+def rollouts_picture(policy, cfg: dict, maze: Maze, out: str | Path, episodes: int = PICTURE_EPISODES) -> Path:
     """The first ``episodes`` evaluation episodes of every protocol of ``cfg`` (the same tasks and seeds as the
     record's), drawn over the maze as one PNG."""
     policy.eval()
-    panels = [(protocol.replace("_", "-"), evaluate.paths(policy, cfg["maze"], protocol, episodes,
+    panels = [(protocol.replace("_", "-"), evaluate.paths(policy, maze, protocol, episodes,
                                                           seed=cfg["eval"]["seed"], device=cfg["device"]))
               for protocol in cfg["eval"]["protocols"]]
     policy.train()
     title = f"{cfg['algo']} on {cfg['maze']} ({cfg['profile']}, seed {cfg['seed']})"
-    return pictures.draw_paths(cfg["maze"], panels, out, title=title)
+    return pictures.draw_paths(maze, panels, out, title=title)
 
 
 def draw_rollouts(record_path: str | Path, out: str | Path | None = None,
@@ -314,7 +314,7 @@ def draw_rollouts(record_path: str | Path, out: str | Path | None = None,
     record_path = Path(record_path)
     agent, record = load_agent(record_path)
     out = Path(out) if out else record_path.with_name(record_path.stem + ".rollouts.png")
-    return rollouts_picture(agent.policy, record["config"], out, episodes)
+    return rollouts_picture(agent.policy, record["config"], get_maze(record["config"]["maze"]), out, episodes)
 
 
 def _rerun_command(record: dict, record_path: Path) -> str:
@@ -362,7 +362,8 @@ def rescore(record_path: str | Path, protocols: list[str] | None = None, episode
     cfg["eval"]["seed"] = int(cfg["eval"]["seed"] if seed is None else seed)
     name = record["dataset"]["name"]
     local_ref = datasets.read_manifest(name, cfg["dataset"]["root"])["reference_scores"]["local"]
-    return evaluate_all(agent.policy, cfg, int(episodes or cfg["eval"]["episodes"]), local_ref, torch.device(device))
+    return evaluate_all(agent.policy, cfg, get_maze(cfg["maze"]), int(episodes or cfg["eval"]["episodes"]), local_ref,
+                        torch.device(device))
 
 
 # ------------------------------------------------------------------------------------------------ backend

@@ -22,16 +22,18 @@ def _synthetic_transitions(n: int, episode_length: int = 900) -> TensorDict:
 
 def generation(quick: bool) -> list[dict]:
     from bench.tasks.maze2d.datasets import generate_stream
+    from bench.tasks.maze2d.mazes import get_maze
 
     steps = 10_000 if quick else 50_000
     rows = []
-    for maze in ("umaze", "large"):
+    for name in ("umaze", "large"):
+        maze = get_maze(name)
         ms = median_ms(lambda: generate_stream(maze, steps, seed=0), reps=3, warmup=0)
-        rows.append({"group": "generation", "name": f"D4RL recipe stream, {maze}", "config": f"{steps} steps",
+        rows.append({"group": "generation", "name": f"D4RL recipe stream, {name}", "config": f"{steps} steps",
                      "median_ms": ms, "rate": f"{steps / ms * 1e3:,.0f} steps/s", "target": "≥ 15,000 steps/s"})
     from bench.tasks.maze2d.envs import make_env
 
-    env = make_env("umaze", continuing_task=True, reset_target=True).unwrapped
+    env = make_env(get_maze("umaze"), continuing_task=True, reset_target=True).unwrapped
     env.reset(seed=0)
     action = np.zeros(2)
     raw = median_ms(lambda: [env.step(action) for _ in range(steps)], reps=3, warmup=0)
@@ -69,15 +71,17 @@ def sampling(quick: bool) -> list[dict]:
 
 def evaluation(quick: bool) -> list[dict]:
     from bench.tasks.maze2d import evaluate
+    from bench.tasks.maze2d.mazes import get_maze
 
     episodes = 100 if quick else 500
     rows = []
-    for maze in ("umaze", "large"):
-        horizon = evaluate.get_maze(maze).horizon
+    for name in ("umaze", "large"):
+        maze = get_maze(name)
+        horizon = maze.horizon
         evaluate.evaluate(evaluate.random_policy(0), maze, "single_goal", episodes, seed=0)  # builds the env pool
         ms = median_ms(lambda: evaluate.evaluate(evaluate.random_policy(0), maze, "single_goal", episodes, seed=0),
                        reps=3, warmup=0)
-        rows.append({"group": "evaluation", "name": f"batched episodes, random policy, {maze}",
+        rows.append({"group": "evaluation", "name": f"batched episodes, random policy, {name}",
                      "config": f"{episodes} episodes × {horizon} steps", "median_ms": ms,
                      "rate": f"{episodes * horizon / ms * 1e3:,.0f} env steps/s", "target": ""})
     return rows

@@ -16,10 +16,12 @@ from bench.tasks.maze2d.envs import Task
 from bench.tasks.maze2d.mazes import MAZES, get_maze
 from bench.tasks.maze2d.simulator import PlannerPolicy, PointMazeSimulator, make_cost, run_planner_episodes
 
+UMAZE = get_maze("umaze")
+
 
 def simulator_rows(quick: bool) -> list[dict]:
     rows = []
-    sim = PointMazeSimulator("umaze")
+    sim = PointMazeSimulator(UMAZE)
     rng = np.random.default_rng(0)
     start = np.array([-1.0, -1.0, 0.0, 0.0])
     samples, horizon = 256, 32
@@ -27,7 +29,7 @@ def simulator_rows(quick: bool) -> list[dict]:
     ms = median_ms(lambda: sim.rollout(start, actions), reps=5, warmup=1)
     rows.append({"name": "simulator: mujoco.rollout, 1 thread", "config": f"K={samples} × H={horizon}",
                  "median_ms": ms, "rate": f"{samples * horizon / ms * 1e3:,.0f} steps/s"})
-    threaded = PointMazeSimulator("umaze", nthread=2)
+    threaded = PointMazeSimulator(UMAZE, nthread=2)
     ms2 = median_ms(lambda: threaded.rollout(start, actions), reps=5, warmup=1)
     rows.append({"name": "simulator: mujoco.rollout, 2 threads", "config": f"K={samples} × H={horizon}",
                  "median_ms": ms2, "rate": f"{samples * horizon / ms2 * 1e3:,.0f} steps/s"})
@@ -44,14 +46,13 @@ def simulator_rows(quick: bool) -> list[dict]:
 
 def planning_rows(quick: bool) -> list[dict]:
     rows = []
-    maze = get_maze("umaze")
-    sim = PointMazeSimulator("umaze")
-    goal = torch.tensor([[*maze.cell_to_xy(maze.eval_goal_cell), 0.0, 0.0]], dtype=torch.float64)
+    sim = PointMazeSimulator(UMAZE)
+    goal = torch.tensor([[*UMAZE.cell_to_xy(UMAZE.eval_goal_cell), 0.0, 0.0]], dtype=torch.float64)
     start = torch.tensor([[1.0, -1.0, 0.0, 0.0]], dtype=torch.float64)
     for profile in ("quick", "paper"):
         knobs = PROFILES[profile]["planner"]
         for envs in ((1, 8) if profile == "quick" else (1,)):
-            planner = MPPIPlanner(sim.model_fn, make_cost(knobs["cost"], "umaze"), knobs["horizon"], knobs["samples"],
+            planner = MPPIPlanner(sim.model_fn, make_cost(knobs["cost"], UMAZE), knobs["horizon"], knobs["samples"],
                                   knobs["temperature"], knobs["noise_std"], knobs["iterations"],
                                   generator=torch.Generator().manual_seed(0))
             states, goals = start.expand(envs, 4).clone(), goal.expand(envs, 4).clone()
@@ -65,21 +66,21 @@ def planning_rows(quick: bool) -> list[dict]:
     # a real batch of single-goal umaze episodes at the quick profile (the number the suite will pay)
     knobs = PROFILES["quick"]["planner"]
     episodes = 4
-    planner = MPPIPlanner(sim.model_fn, make_cost(knobs["cost"], "umaze"), knobs["horizon"], knobs["samples"],
+    planner = MPPIPlanner(sim.model_fn, make_cost(knobs["cost"], UMAZE), knobs["horizon"], knobs["samples"],
                           knobs["temperature"], knobs["noise_std"], knobs["iterations"],
                           generator=torch.Generator().manual_seed(0))
     started = time.perf_counter()
-    run_planner_episodes(PlannerPolicy(planner), "umaze", [Task(maze.eval_goal_cell)] * episodes, seed=0)
+    run_planner_episodes(PlannerPolicy(planner), UMAZE, [Task(UMAZE.eval_goal_cell)] * episodes, seed=0)
     elapsed = time.perf_counter() - started
     rows.append({"name": "MPPI episodes, quick profile", "config": f"umaze single-goal, {episodes} episodes batched",
                  "median_ms": elapsed * 1e3, "rate": f"{episodes / elapsed:.3g} episodes/s"})
     if not quick:
         knobs = PROFILES["paper"]["planner"]
-        planner = MPPIPlanner(sim.model_fn, make_cost(knobs["cost"], "umaze"), knobs["horizon"], knobs["samples"],
+        planner = MPPIPlanner(sim.model_fn, make_cost(knobs["cost"], UMAZE), knobs["horizon"], knobs["samples"],
                               knobs["temperature"], knobs["noise_std"], knobs["iterations"],
                               generator=torch.Generator().manual_seed(0))
         started = time.perf_counter()
-        run_planner_episodes(PlannerPolicy(planner), "umaze", [Task(maze.eval_goal_cell)], seed=0)
+        run_planner_episodes(PlannerPolicy(planner), UMAZE, [Task(UMAZE.eval_goal_cell)], seed=0)
         elapsed = time.perf_counter() - started
         rows.append({"name": "MPPI episodes, paper profile", "config": "umaze single-goal, 1 episode",
                      "median_ms": elapsed * 1e3, "rate": f"{1 / elapsed:.3g} episodes/s"})

@@ -33,7 +33,7 @@ from bench.core import artifacts
 from bench.core.artifacts import ArtifactError
 from bench.tasks.maze2d import evaluate
 from bench.tasks.maze2d.envs import make_env
-from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, WaypointController, get_maze
+from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, Maze, WaypointController, get_maze
 
 NAMESPACE = "gcrl"
 RECIPE = "d4rl-maze2d-noisy"
@@ -61,6 +61,7 @@ def size_tag(size: int) -> str:
 
 
 def dataset_name(maze: str, size: int, seed: int) -> str:
+    """The dataset's name from the maze's *name* (validated: an unknown maze raises, listing the valid ones)."""
     get_maze(maze)
     return f"pointmaze-{maze}-{size_tag(size)}-s{seed}"
 
@@ -94,9 +95,8 @@ def _minari_path(root):
             os.environ["MINARI_DATASETS_PATH"] = previous
 
 
-def generate_stream(maze: str, size: int, seed: int, progress=None) -> dict[str, np.ndarray]:
+def generate_stream(maze: Maze, size: int, seed: int, progress=None) -> dict[str, np.ndarray]:
     """Roll the noisy controller for ``size`` steps; returns the stream and its episode boundaries."""
-    spec = get_maze(maze)
     env = make_env(maze, continuing_task=True, reset_target=True).unwrapped
     rng = np.random.default_rng(seed)
     controller = WaypointController(maze, rng=rng, jitter=True)
@@ -123,7 +123,7 @@ def generate_stream(maze: str, size: int, seed: int, progress=None) -> dict[str,
         if info["success"]:  # the env has already drawn the next goal
             reached[t] = ends[t] = True
             steps_on_goal = 0
-        elif steps_on_goal >= spec.horizon:
+        elif steps_on_goal >= maze.horizon:
             env.goal = env.add_xy_position_noise(env.generate_target_goal())
             env.update_target_site_pos()
             ends[t] = True
@@ -189,7 +189,7 @@ def _episode_buffers(stream: dict[str, np.ndarray]):
         start = end + 1
 
 
-def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: int = 100, force: bool = False,
+def build(maze: Maze, size: int, seed: int = 0, root=None, reference_episodes: int = 100, force: bool = False,
           quiet: bool = False) -> dict:
     """Generate, write (Minari) and manifest one dataset; returns the manifest. Deterministic from ``seed``.
 
@@ -198,8 +198,7 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
     import minari
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    spec = get_maze(maze)
-    name = dataset_name(maze, size, seed)
+    name = dataset_name(maze.name, size, seed)
     root = dataset_root(root)
     target = root / NAMESPACE / f"{name}-v0"
     try:
@@ -220,7 +219,7 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
     flat = flat_from_stream(stream)
     refs = evaluate.local_reference_scores(maze, episodes=reference_episodes)
     env = make_env(maze, continuing_task=True, reset_target=True)
-    eval_env = make_env(maze, continuing_task=True, reset_target=False, max_episode_steps=spec.horizon)
+    eval_env = make_env(maze, continuing_task=True, reset_target=False, max_episode_steps=maze.horizon)
     with artifacts.scratch_dir(target) as scratch:
         written = time.perf_counter()
         with _minari_path(scratch):
@@ -235,11 +234,11 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
                 code_permalink="bench/tasks/maze2d/datasets.py",
                 ref_min_score=refs["random"],
                 ref_max_score=refs["expert"],
-                description=f"PointMaze {maze}: {size} transitions of the D4RL maze2d noisy recipe, seed {seed}.",
+                description=f"PointMaze {maze.name}: {size} transitions of the D4RL maze2d noisy recipe, seed {seed}.",
             )
         write_s = time.perf_counter() - written
         staged = scratch / NAMESPACE / f"{name}-v0"
-        manifest = _manifest(name, maze, size, seed, spec, stream, flat, refs, reference_episodes,
+        manifest = _manifest(name, maze, size, seed, stream, flat, refs, reference_episodes,
                              artifacts.sha256_file(staged / "data" / "main_data.hdf5"), generate_s, write_s)
         if previous is not None and previous.get("flat_sha256") not in (None, manifest["flat_sha256"]):
             manifest["previous_flat_sha256"] = previous["flat_sha256"]
@@ -254,15 +253,15 @@ def build(maze: str, size: int, seed: int = 0, root=None, reference_episodes: in
     return manifest
 
 
-def _manifest(name, maze, size, seed, spec, stream, flat, refs, reference_episodes, file_sha256, generate_s,
+def _manifest(name: str, maze: Maze, size, seed, stream, flat, refs, reference_episodes, file_sha256, generate_s,
               write_s) -> dict:
     return {
         "name": name,
         "minari_id": minari_id(name),
         "recipe": RECIPE,
         "recipe_version": RECIPE_VERSION,
-        "maze": maze,
-        "env_id": spec.gym_id,
+        "maze": maze.name,
+        "env_id": maze.gym_id,
         "seed": seed,
         "size": size,
         "episodes": int(stream["ends"].sum()),
@@ -272,7 +271,7 @@ def _manifest(name, maze, size, seed, spec, stream, flat, refs, reference_episod
         "file_sha256": file_sha256,
         "flat_sha256": flat_checksum(flat),
         "reference_scores": {
-            "d4rl": {"min": spec.d4rl_ref[0], "max": spec.d4rl_ref[1]},
+            "d4rl": {"min": maze.d4rl_ref[0], "max": maze.d4rl_ref[1]},
             "local": {"min": refs["random"], "max": refs["expert"], "episodes": reference_episodes,
                       "protocol": "single_goal", "first_reset_seed": evaluate.REFERENCE_SEED},
         },
@@ -383,12 +382,15 @@ def load(name: str, device: str | torch.device = "cpu", root=None) -> TensorDict
 
 def ensure(maze: str, size: int, seed: int = 0, root=None, quiet: bool = False) -> str:
     """Build the dataset unless it is built (manifest and file there: :func:`state`); an incomplete one (a killed
-    build, or only its committed manifest) is rebuilt, saying so on one line. Returns its name."""
+    build, or only its committed manifest) is rebuilt, saying so on one line. Returns its name.
+
+    Like :func:`dataset_name` it takes the maze's *name* (what configs and run specs hold; the CLI's ``train`` and
+    the runner's ``prepare`` call it) and resolves it once, for :func:`build`."""
     name = dataset_name(maze, size, seed)
     reason = needs_build(name, root)
     if reason is not None:
         artifacts.note(f"dataset {name} {reason}: building it")
-        build(maze, size, seed, root=root, force=True, quiet=quiet)
+        build(get_maze(maze), size, seed, root=root, force=True, quiet=quiet)
     return name
 
 

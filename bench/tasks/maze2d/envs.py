@@ -15,7 +15,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, get_maze
+from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, Maze
 
 
 @dataclass
@@ -25,23 +25,23 @@ class Task:
     goal_xy: tuple[float, float] | None = None  # None: the goal cell's centre with the env's own ±0.25 noise
 
 
-def make_env(maze: str, **kwargs):
+def make_env(maze: Maze, **kwargs):
     """A gymnasium-robotics PointMaze env (the unwrapped MuJoCo env; time limits are the caller's)."""
     import gymnasium as gym
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
-    return gym.make(get_maze(maze).gym_id, **kwargs)
+    return gym.make(maze.gym_id, **kwargs)
 
 
-_POOL: dict[str, list] = {}  # idle sub-envs per maze: building one compiles its MuJoCo model (~70 ms)
+_POOL: dict[str, list] = {}  # idle sub-envs per maze name: building one compiles its MuJoCo model (~70 ms)
 
 
-def _acquire(maze: str, count: int) -> list:
+def _acquire(maze: Maze, count: int) -> list:
     """``count`` sub-envs of ``maze``; idle ones of other mazes are dropped (each holds ~12 MB of MuJoCo memory)."""
-    for other in [m for m in _POOL if m != maze]:
+    for other in [name for name in _POOL if name != maze.name]:
         del _POOL[other]
-    idle = _POOL.setdefault(maze, [])
+    idle = _POOL.setdefault(maze.name, [])
     taken = [idle.pop() for _ in range(min(count, len(idle)))]
     taken += [make_env(maze, continuing_task=True, reset_target=False).unwrapped for _ in range(count - len(taken))]
     return taken
@@ -52,9 +52,9 @@ class PointMazeBatchEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, maze: str, num_envs: int, seed: int = 0, device: str | torch.device = "cpu"):
+    def __init__(self, maze: Maze, num_envs: int, seed: int = 0, device: str | torch.device = "cpu"):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.maze = get_maze(maze)
+        self.maze = maze
         self.num_envs = num_envs
         self.horizon = self.maze.horizon
         self._envs = _acquire(maze, num_envs)

@@ -19,7 +19,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from bench.tasks.maze2d.envs import PointMazeBatchEnv, Task
-from bench.tasks.maze2d.mazes import WaypointController, get_maze
+from bench.tasks.maze2d.mazes import Maze, WaypointController
 
 PROTOCOLS = ("single_goal", "multi_goal", "ogbench_tasks")
 REFERENCE_SEED = 123  # Minari's first reset seed for reference scores
@@ -35,7 +35,7 @@ def check_protocol(name: str) -> str:
 class ExpertController(nn.Module):
     """The noise-free D4RL waypoint controller, one per batched episode (numpy; the honest upper anchor)."""
 
-    def __init__(self, maze: str):
+    def __init__(self, maze: Maze):
         super().__init__()
         self.maze = maze
         self.controllers: list[WaypointController] = []
@@ -64,7 +64,7 @@ def as_policy(module: nn.Module) -> TensorDictModule:
     return TensorDictModule(module, in_keys=["observation", "goal"], out_keys=["action"])
 
 
-def expert_policy(maze: str) -> TensorDictModule:
+def expert_policy(maze: Maze) -> TensorDictModule:
     return as_policy(ExpertController(maze))
 
 
@@ -72,9 +72,8 @@ def random_policy(seed: int = 0) -> TensorDictModule:
     return as_policy(RandomController(seed))
 
 
-def _tasks(maze_name: str, protocol: str, episodes: int, seed: int) -> list[Task]:
+def _tasks(maze: Maze, protocol: str, episodes: int, seed: int) -> list[Task]:
     """Every episode's task, drawn up front from ``seed`` (so batching never changes which tasks are run)."""
-    maze = get_maze(maze_name)
     if protocol == "single_goal":
         return [Task(maze.eval_goal_cell) for _ in range(episodes)]
     if protocol == "multi_goal":
@@ -83,12 +82,12 @@ def _tasks(maze_name: str, protocol: str, episodes: int, seed: int) -> list[Task
         noise = np.random.default_rng(seed)  # ±0.1 goal noise (Diffuser's multi2d)
         return [Task(c, goal_xy=tuple(maze.cell_to_xy(c) + noise.uniform(-0.1, 0.1, size=2))) for c in chosen]
     if not maze.ogbench_tasks:
-        raise ValueError(f"maze {maze_name!r} has no OGBench tasks (only medium and large do)")
+        raise ValueError(f"maze {maze.name!r} has no OGBench tasks (only medium and large do)")
     per_task = math.ceil(episodes / len(maze.ogbench_tasks))
     return [Task(goal, reset_cell=start) for start, goal in maze.ogbench_tasks for _ in range(per_task)]
 
 
-def run_episodes(policy, maze: str, tasks: list[Task], seed: int, device="cpu",
+def run_episodes(policy, maze: Maze, tasks: list[Task], seed: int, device="cpu",
                  keep_paths: bool = False) -> dict[str, np.ndarray]:
     """Roll ``policy`` on every task (batched, ``MAX_BATCH`` at a time; a policy module with ``reset(n)`` is reset
     before each batch); per-episode returns and successes, and with
@@ -114,14 +113,14 @@ def run_episodes(policy, maze: str, tasks: list[Task], seed: int, device="cpu",
     return {k: np.concatenate(v) for k, v in out.items() if v}
 
 
-def paths(policy, maze: str, protocol: str, episodes: int, seed: int = 0, device="cpu") -> dict[str, np.ndarray]:
+def paths(policy, maze: Maze, protocol: str, episodes: int, seed: int = 0, device="cpu") -> dict[str, np.ndarray]:
     """The first ``episodes`` episodes of :func:`evaluate`'s protocol (the same tasks and seeds), with their paths."""
     check_protocol(protocol)
     if episodes > MAX_BATCH:
         raise ValueError(f"paths: episodes={episodes} must be at most {MAX_BATCH} (one batch)")
     tasks = _tasks(maze, protocol, max(episodes, 1) if protocol != "ogbench_tasks" else 5 * episodes, seed)
     if protocol == "ogbench_tasks":  # one episode of each of the first tasks
-        per_task = len(tasks) // len(get_maze(maze).ogbench_tasks)
+        per_task = len(tasks) // len(maze.ogbench_tasks)
         tasks = tasks[::per_task][:episodes]
     return run_episodes(policy, maze, tasks[:episodes], seed=seed, device=device, keep_paths=True)
 
@@ -136,19 +135,18 @@ def _mean_se(values: np.ndarray) -> tuple[float, float]:
     return float(values.mean()), se
 
 
-def evaluate(policy, maze: str, protocol: str, episodes: int, seed: int = 0, local_ref: dict | None = None,
+def evaluate(policy, maze: Maze, protocol: str, episodes: int, seed: int = 0, local_ref: dict | None = None,
              device="cpu") -> dict:
     """One protocol's metrics (keys as in docs/interfaces.md)."""
     check_protocol(protocol)
-    spec = get_maze(maze)
     tasks = _tasks(maze, protocol, episodes, seed)
     result = run_episodes(policy, maze, tasks, seed=seed, device=device)
     if protocol == "ogbench_tasks":
-        per_task = result["successes"].reshape(len(spec.ogbench_tasks), -1).mean(-1) * 100
+        per_task = result["successes"].reshape(len(maze.ogbench_tasks), -1).mean(-1) * 100
         mean, se = _mean_se(result["successes"] * 100.0)
         return {"success": mean, "success_se": se, "per_task": per_task.tolist(), "episodes": len(tasks)}
     returns = result["returns"]
-    d4rl = normalize(returns, *spec.d4rl_ref)
+    d4rl = normalize(returns, *maze.d4rl_ref)
     metrics = {"return": float(returns.mean()), "episodes": len(tasks), "episode_returns": returns.tolist(),
                "success": float(result["successes"].mean() * 100)}
     metrics["normalized_d4rl"], metrics["normalized_d4rl_se"] = _mean_se(d4rl)
@@ -158,7 +156,7 @@ def evaluate(policy, maze: str, protocol: str, episodes: int, seed: int = 0, loc
     return metrics
 
 
-def local_reference_scores(maze: str, episodes: int = 100) -> dict[str, float]:
+def local_reference_scores(maze: Maze, episodes: int = 100) -> dict[str, float]:
     """Minari's recipe: mean single-goal return of a random policy and of the noise-free controller."""
     tasks = _tasks(maze, "single_goal", episodes, REFERENCE_SEED)
     random_returns = run_episodes(random_policy(REFERENCE_SEED), maze, tasks, seed=REFERENCE_SEED)["returns"]

@@ -103,9 +103,10 @@ _MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))
 
 
 @lru_cache(maxsize=None)
-def cell_distances(maze_name: str) -> dict[tuple[int, int], np.ndarray]:
-    """All-pairs shortest path lengths in cell moves (BFS), ``{source_cell: [H, W] array}`` (−1 = unreachable)."""
-    maze = get_maze(maze_name)
+def cell_distances(maze: Maze) -> dict[tuple[int, int], np.ndarray]:
+    """All-pairs shortest path lengths in cell moves (BFS), ``{source_cell: [H, W] array}`` (−1 = unreachable).
+
+    Cached per maze (a frozen, hashable ``Maze``: equal mazes share one table)."""
     result = {}
     for source in maze.open_cells:
         dist = np.full((maze.height, maze.width), -1, dtype=np.int64)
@@ -122,11 +123,10 @@ def cell_distances(maze_name: str) -> dict[tuple[int, int], np.ndarray]:
     return result
 
 
-def geodesic_distance(maze_name: str, xy_a: np.ndarray, xy_b: np.ndarray) -> np.ndarray:
+def geodesic_distance(maze: Maze, xy_a: np.ndarray, xy_b: np.ndarray) -> np.ndarray:
     """Cell-BFS distance between the cells of ``xy_a`` and ``xy_b`` (arrays ``[..., 2]``), in cell moves."""
-    maze = get_maze(maze_name)
     cells_a, cells_b = maze.cells_of(xy_a), maze.cells_of(xy_b)
-    table = cell_distances(maze_name)
+    table = cell_distances(maze)
     flat_a = cells_a.reshape(-1, 2)
     flat_b = cells_b.reshape(-1, 2)
     out = np.array([table[tuple(a)][tuple(b)] if tuple(a) in table else -1 for a, b in zip(flat_a, flat_b)])
@@ -134,12 +134,12 @@ def geodesic_distance(maze_name: str, xy_a: np.ndarray, xy_b: np.ndarray) -> np.
 
 
 @lru_cache(maxsize=None)
-def q_iteration_policy(maze_name: str, goal_cell: tuple[int, int], sweeps: int = 50, gamma: float = 0.99):
+def q_iteration_policy(maze: Maze, goal_cell: tuple[int, int], sweeps: int = 50, gamma: float = 0.99):
     """D4RL's planner: tabular Q-iteration over cells (reward 1 on entering the goal cell, 4 moves).
 
     Returns ``next_cell[i, j] -> (row, col)`` as an ``[H, W, 2]`` array: the greedy move from each open cell.
+    Cached per (maze, goal cell, sweeps, gamma).
     """
-    maze = get_maze(maze_name)
     free = np.array(maze.grid) == 0
     values = np.zeros(free.shape)
     q = np.zeros(free.shape + (4,))
@@ -161,11 +161,11 @@ def q_iteration_policy(maze_name: str, goal_cell: tuple[int, int], sweeps: int =
     return next_cell
 
 
-def plan_cells(maze_name: str, start_cell: tuple[int, int], goal_cell: tuple[int, int]) -> list[tuple[int, int]]:
+def plan_cells(maze: Maze, start_cell: tuple[int, int], goal_cell: tuple[int, int]) -> list[tuple[int, int]]:
     """Greedy rollout of the Q-iteration policy: the cells after ``start_cell`` up to and including ``goal_cell``."""
-    next_cell = q_iteration_policy(maze_name, tuple(goal_cell))
+    next_cell = q_iteration_policy(maze, tuple(goal_cell))
     path, cell = [], tuple(start_cell)
-    for _ in range(get_maze(maze_name).height * get_maze(maze_name).width):
+    for _ in range(maze.height * maze.width):
         if cell == tuple(goal_cell):
             break
         cell = tuple(int(v) for v in next_cell[cell])
@@ -183,8 +183,8 @@ class WaypointController:
 
     P_GAIN, D_GAIN, REACHED = 10.0, -1.0, 0.1
 
-    def __init__(self, maze_name: str, rng: np.random.Generator | None = None, jitter: bool = True):
-        self.maze = get_maze(maze_name)
+    def __init__(self, maze: Maze, rng: np.random.Generator | None = None, jitter: bool = True):
+        self.maze = maze
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.jitter = jitter
         self.goal = None
@@ -194,7 +194,7 @@ class WaypointController:
 
     def _plan(self, xy: np.ndarray, goal: np.ndarray) -> None:
         start, goal_cell = self.maze.xy_to_cell(xy), self.maze.xy_to_cell(goal)
-        self.cells = [start] + plan_cells(self.maze.name, start, goal_cell)
+        self.cells = [start] + plan_cells(self.maze, start, goal_cell)
         self.waypoints = []
         for cell in self.cells[1:-1]:
             centre = self.maze.cell_to_xy(cell)

@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 
 from bench.core.records import atomic_write
-from bench.tasks.maze2d.mazes import get_maze
+from bench.tasks.maze2d.mazes import Maze
 
 
-def draw_paths(maze: str, panels: list[tuple[str, dict]], out: str | Path, title: str = "") -> Path:
+def draw_paths(maze: Maze, panels: list[tuple[str, dict]], out: str | Path, title: str = "") -> Path:
     """One panel per ``(label, paths)`` (``paths`` as :func:`bench.tasks.maze2d.evaluate.paths` returns them):
     walls in grey, each episode's path (green when it reached its goal, red otherwise), its start (circle) and goal
     (star). Written atomically to ``out``."""
@@ -19,14 +19,13 @@ def draw_paths(maze: str, panels: list[tuple[str, dict]], out: str | Path, title
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    spec = get_maze(maze)
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels) * spec.width / spec.height + 0.4, 3.6),
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels) * maze.width / maze.height + 0.4, 3.6),
                              squeeze=False)
     for ax, (label, result) in zip(axes[0], panels):
-        for i, row in enumerate(spec.grid):
+        for i, row in enumerate(maze.grid):
             for j, wall in enumerate(row):
                 if wall:
-                    x, y = spec.cell_to_xy((i, j))
+                    x, y = maze.cell_to_xy((i, j))
                     ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.55", lw=0))
         colors = np.where(result["successes"], "tab:green", "tab:red")
         for path, goal, color in zip(result["paths"], result["goals"], colors):
@@ -35,8 +34,8 @@ def draw_paths(maze: str, panels: list[tuple[str, dict]], out: str | Path, title
             ax.plot(*goal, "*", color="gold", ms=12, mec="black", mew=0.6)
         reached = int(np.sum(result["successes"]))
         ax.set_title(f"{label}: {reached}/{len(colors)} reached", fontsize=9)
-        ax.set_xlim(-spec.width / 2, spec.width / 2)
-        ax.set_ylim(-spec.height / 2, spec.height / 2)
+        ax.set_xlim(-maze.width / 2, maze.width / 2)
+        ax.set_ylim(-maze.height / 2, maze.height / 2)
         ax.set_aspect("equal")
         ax.set_xticks([])
         ax.set_yticks([])

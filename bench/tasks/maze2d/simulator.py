@@ -27,7 +27,7 @@ from mujoco import rollout as mj_rollout
 
 from bench.tasks.maze2d.envs import make_env
 from bench.tasks.maze2d.evaluate import MAX_BATCH, run_episodes
-from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, cell_distances, get_maze
+from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, Maze, cell_distances
 
 VELOCITY_LIMIT = 5.0  # gymnasium_robotics PointEnv._clip_velocity
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
@@ -39,8 +39,8 @@ class PointMazeSimulator:
     ``nthread`` > 0 runs ``mujoco.rollout`` on a thread pool of that many MjData; 0 steps on the calling thread.
     """
 
-    def __init__(self, maze: str, nthread: int = 0):
-        self.maze = get_maze(maze)
+    def __init__(self, maze: Maze, nthread: int = 0):
+        self.maze = maze
         self.env = make_env(maze, continuing_task=True, reset_target=False).unwrapped
         self.env.reset(seed=0)  # sets a goal, which the env's step needs (rollout_gymnasium)
         point = self.env.point_env
@@ -145,8 +145,8 @@ class GeodesicCost:
     at the opening the path leaves by, not through the wall at the goal (with the Euclidean distance to the goal as
     the tie-break, MPPI stalls against umaze's inner wall exactly as the greedy controller does)."""
 
-    def __init__(self, maze: str, weight: float = 1.0):
-        self.maze = get_maze(maze)
+    def __init__(self, maze: Maze, weight: float = 1.0):
+        self.maze = maze
         h, w = self.maze.height, self.maze.width
         table = cell_distances(maze)
         full = np.full((h, w, h, w), -1, dtype=np.int64)
@@ -193,7 +193,7 @@ class GeodesicCost:
 COSTS = {"sparse": lambda maze: sparse_cost, "distance": lambda maze: distance_cost, "geodesic": GeodesicCost}
 
 
-def make_cost(name: str, maze: str):
+def make_cost(name: str, maze: Maze):
     if name not in COSTS:
         raise ValueError(f"unknown planner cost {name!r}; valid: {', '.join(COSTS)}")
     return COSTS[name](maze)
@@ -216,7 +216,7 @@ class PlannerPolicy(torch.nn.Module):
         return action.to(observation.dtype)
 
 
-def run_planner_episodes(policy: PlannerPolicy, maze: str, tasks: list, seed: int) -> dict[str, np.ndarray]:
+def run_planner_episodes(policy: PlannerPolicy, maze: Maze, tasks: list, seed: int) -> dict[str, np.ndarray]:
     """``evaluate.run_episodes`` for a stateful planner: the same batches, start states and seeds, with the
     planner's warm start cleared before each batch of episodes."""
     from tensordict.nn import TensorDictModule
