@@ -637,7 +637,8 @@ def test_learned_distance_tracks_maze_geodesic(umaze_data):
 def test_qrl_smoke_run_beats_random(umaze_name, tmp_path: Path):
     """A shortened quick-profile run on the session's umaze dataset beats the untrained (centred) policy and the
     uniform-random one on multi-goal. Measured (2026-12-15, 2,000 steps, 100 episodes): 65.1 ± 9.0 (seed 0; 1,500
-    steps: 59.0 / 60.0 for seeds 1 / 2) against −17.3 untrained; ~60–85 s on one thread."""
+    steps: 59.0 / 60.0 for seeds 1 / 2) against −17.3 untrained; ~60–85 s on one thread. With the truncated goal law
+    and the official update order (issue 14): 65.2 ± 8.9 (seed 0) against −17.3 untrained and −5.0 random."""
     from bench.experiments import maze2d
     common = ["dataset.size=30000", "eval.episodes=100", "train.eval_every=0", 'eval.protocols=["multi_goal"]']
     cfg = maze2d.resolve("qrl", "umaze", "quick", 0, common + ["train.steps=2000"])
@@ -652,6 +653,9 @@ def test_qrl_smoke_run_beats_random(umaze_name, tmp_path: Path):
     from bench.tasks.maze2d import evaluate
     from bench.tasks.maze2d.mazes import get_maze
     rand = evaluate.evaluate(evaluate.random_policy(0), get_maze("umaze"), "multi_goal", 100, seed=cfg["eval"]["seed"])
+    print(f"QRL smoke run (multi-goal, 100 episodes): trained {trained:.1f} ± "
+          f"{rec['metrics']['multi_goal']['normalized_d4rl_se']:.1f}, untrained {untrained:.1f}, random "
+          f"{rand['normalized_d4rl']:.1f}; training + evaluation {rec['wall_time_s']:.0f} s")
     assert trained > rand["normalized_d4rl"] + 2 * (rec["metrics"]["multi_goal"]["normalized_d4rl_se"]
                                                      + rand["normalized_d4rl_se"]), (trained, rand)
 
