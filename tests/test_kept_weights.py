@@ -47,7 +47,9 @@ def test_tampered_or_mismatched_weights_are_refused_naming_the_run(finished_run,
     copy = tmp_path / path.name
     copy.write_text(path.read_text())
     weights = (path.parent / record["weights"]["file"]).read_bytes()
-    (tmp_path / record["weights"]["file"]).write_bytes(weights[:-10] + b"0123456789")
+    middle = len(weights) // 2  # one flipped byte inside the archive
+    (tmp_path / record["weights"]["file"]).write_bytes(weights[:middle] + bytes([weights[middle] ^ 0xFF]) +
+                                                      weights[middle + 1:])
     with pytest.raises(ArtifactError, match=r"weights of run gcbc/umaze/smoke-seed0 .*does not match.*python -m bench"):
         maze2d.load_agent(copy)
     (tmp_path / record["weights"]["file"]).write_bytes(weights)

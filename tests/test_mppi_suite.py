@@ -60,7 +60,9 @@ def test_mppi_qrl_refuses_missing_tampered_or_mismatched_qrl_weights(qrl_run, tm
     copy = tmp_path / "qrl.json"
     copy.write_text(path.read_text())
     weights = (path.parent / record["weights"]["file"]).read_bytes()
-    (tmp_path / record["weights"]["file"]).write_bytes(weights[:-4] + b"\0\0\0\0")
+    middle = len(weights) // 2
+    (tmp_path / record["weights"]["file"]).write_bytes(weights[:middle] + bytes([weights[middle] ^ 0xFF]) +
+                                                      weights[middle + 1:])
     with pytest.raises(maze2d.artifacts.ArtifactError, match=r"weights of run qrl/umaze/smoke-seed0 .*does not match"):
         maze2d.run(_mppi_qrl_cfg(copy), tmp_path / "c.json", quiet=True)
 
