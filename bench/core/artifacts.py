@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
-from bench.core.records import atomic_write
+from bench.core.records import atomic_write, fsync_folder
 
 
 class ArtifactError(RuntimeError):
@@ -131,19 +131,6 @@ def require(what: str, manifest_path: str | os.PathLike, files: Iterable[str | o
 
 
 # ------------------------------------------------------------------------------------------------- durable moves
-def _fsync_folder(path: Path) -> None:
-    try:
-        folder = os.open(path, os.O_RDONLY)
-    except OSError:  # a folder that cannot be opened (some filesystems): renames are still atomic
-        return
-    try:
-        os.fsync(folder)
-    except OSError:
-        pass
-    finally:
-        os.close(folder)
-
-
 def fsync_tree(path: str | os.PathLike) -> None:
     """fsync a file, or every file and folder under a directory (memmap files included), so that a rename that
     publishes them cannot land before their contents."""
@@ -156,7 +143,7 @@ def fsync_tree(path: str | os.PathLike) -> None:
         for name in names:
             with open(os.path.join(folder, name), "rb") as handle:
                 os.fsync(handle.fileno())
-        _fsync_folder(Path(folder))
+        fsync_folder(Path(folder))
 
 
 def discard(path: str | os.PathLike) -> None:
@@ -164,7 +151,7 @@ def discard(path: str | os.PathLike) -> None:
     path = Path(path)
     if path.exists():
         path.unlink()
-        _fsync_folder(path.parent)
+        fsync_folder(path.parent)
 
 
 def _sibling(path: Path, kind: str) -> Path:
@@ -204,9 +191,9 @@ def install(src: str | os.PathLike, dst: str | os.PathLike) -> None:
         old = _sibling(dst, "old")
         os.rename(dst, old)
     os.replace(src, dst)
-    _fsync_folder(dst.parent)
+    fsync_folder(dst.parent)
     if src.parent != dst.parent:
-        _fsync_folder(src.parent)
+        fsync_folder(src.parent)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 

@@ -47,9 +47,15 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], binary: b
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    fsync_folder(path.parent)
+
+
+def fsync_folder(path: str | os.PathLike) -> None:
+    """fsync a folder, so the renames in it are durable (a folder that cannot be opened: the rename is still
+    atomic)."""
     try:
-        folder = os.open(path.parent, os.O_RDONLY)
-    except OSError:  # a folder that cannot be opened (some filesystems): the rename is still atomic
+        folder = os.open(path, os.O_RDONLY)
+    except OSError:
         return
     try:
         os.fsync(folder)
