@@ -82,11 +82,13 @@ class OfficialStructureLoss(qrl.QRLLoss):
         dynamics = self.dynamics_weight * d_dyn.square().mean()
         return (push, constraint, dynamics), (z, z_next), {"lambda": lam}
 
-    def _actor_terms(self, s, s_next, g_future, a_data, critic_latents):
+    def _actor_terms(self, s, s_next, g_future, a_data, critic_latents, reproject_goals: bool = False):
+        # the goal latents go through the critic's projector here in any case (as in the official code), so the
+        # official update order (``reproject_goals``) needs nothing more
         loc, scale = self.actor(s, s_next.roll(1, 0))
         action = torch.tanh(loc + scale * torch.randn_like(loc))
         dists = []
-        for critic, (z, z_next) in zip(self.critics, critic_latents):
+        for critic, (z, z_next, *_) in zip(self.critics, critic_latents):
             flags = [p.requires_grad for p in critic.parameters()]
             for p in critic.parameters():
                 p.requires_grad_(False)
