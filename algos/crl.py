@@ -55,12 +55,13 @@ class ContrastiveCritic(nn.Module):
     """K twin critics: φ_k(s, a) and ψ_k(g_sel) → ``([K, B, d], [K, B, d])``."""
 
     def __init__(self, obs_dim, act_dim, goal_dim, hidden, repr_dim, num_critics=2, goal_dims=None, impl="batched",
-                 device=None):
+                 device=None, init="torch"):
         super().__init__()
         self.register_buffer("goal_idx", _goal_index(goal_dims, device))
         g_in = len(goal_dims) if goal_dims is not None else goal_dim
-        self.sa_encoder = EnsembleMLP(num_critics, obs_dim + act_dim, hidden, repr_dim, impl=impl, device=device)
-        self.g_encoder = EnsembleMLP(num_critics, g_in, hidden, repr_dim, impl=impl, device=device)
+        self.sa_encoder = EnsembleMLP(num_critics, obs_dim + act_dim, hidden, repr_dim, impl=impl, device=device,
+                                      init=init)
+        self.g_encoder = EnsembleMLP(num_critics, g_in, hidden, repr_dim, impl=impl, device=device, init=init)
 
     def select_goal(self, goal):
         return goal if self.goal_idx is None else goal.index_select(-1, self.goal_idx)
@@ -120,7 +121,8 @@ class ContrastiveRLLoss(LossModule):
 
             loc, scale = self.actor_net(obs, goal)
             dist = TanhGaussian(loc.float(), scale.float())
-            a_pi, logp_pi = dist.rsample_and_log_prob()
+            a_pi = dist.rsample()
+            logp_pi = dist.log_prob(a_pi)  # the authors' (acme's) log_prob of the sample, tail mass beyond ±0.999
             with self.critic_network_params.detach().to_module(critic):
                 phi_pi = critic.phi(obs, a_pi)
             q_pi = (phi_pi.float() * psi.detach().float()).sum(-1)  # f_k(s_i, ã_i, g_i): [K, B]
@@ -148,12 +150,19 @@ class ContrastiveRLLoss(LossModule):
         )
 
 
+# model.init → (actor scheme, critic scheme) (algos.nets.INIT_SCHEMES). "authors" = google-research contrastive_rl
+# networks.py: actor MLP and NormalTanhDistribution head VarianceScaling(1.0, 'fan_in', 'uniform'), φ/ψ encoders
+# VarianceScaling(1.0, 'fan_avg', 'uniform') (Glorot uniform), all biases zero.
+INITS = {"authors": ("fan_in_uniform", "glorot_uniform"), "torch": ("torch", "torch")}
+
+
 def _profile(*, steps, batch, eval_every, log_every, hidden, repr_dim):
     return {
         "train": {"steps": steps, "batch_size": batch, "eval_every": eval_every, "log_every": log_every},
-        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99}}},
+        "sampler": {"goals": {"goal": {"kind": "future", "gamma": 0.99, "truncate": True}}},
         "model": {"critic_hidden": list(hidden), "actor_hidden": list(hidden), "repr_dim": repr_dim, "num_critics": 2,
-                  "goal_dims": [0, 1], "ensemble_impl": "auto", "autocast": None},
+                  "goal_dims": [0, 1], "ensemble_impl": "auto", "autocast": None, "init": "authors",
+                  "min_scale": 1e-6},
         "optim": {"critic_lr": 3e-4, "actor_lr": 3e-4, "eps": 1e-7},
         "loss": {"contrastive": "nce_binary", "logsumexp_weight": 0.01, "bc_weight": 0.05, "entropy_weight": 0.0},
     }
@@ -173,10 +182,16 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
     model, optim, loss_cfg = cfg["model"], cfg["optim"], cfg["loss"]
     goal_dims = model.get("goal_dims")
     impl = resolve_impl(model.get("ensemble_impl", "auto"), device)
+    # absent keys (records made before they existed) rebuild the networks those records were trained with
+    init = model.get("init", "torch")
+    if init not in INITS:
+        raise ValueError(f"model.init must be one of {', '.join(INITS)}, got {init!r}")
+    actor_init, critic_init = INITS[init]
     actor_net = ActorNet(obs_dim, goal_dim, act_dim, model["actor_hidden"], goal_dims=goal_dims, use_goal=True,
-                         device=device)
+                         device=device, min_scale=model.get("min_scale"), hidden_init=actor_init, head_init=actor_init)
     critic = ContrastiveCritic(obs_dim, act_dim, goal_dim, model["critic_hidden"], model["repr_dim"],
-                               num_critics=model.get("num_critics", 2), goal_dims=goal_dims, impl=impl, device=device)
+                               num_critics=model.get("num_critics", 2), goal_dims=goal_dims, impl=impl, device=device,
+                               init=critic_init)
     loss = ContrastiveRLLoss(actor_net, critic, contrastive=loss_cfg["contrastive"],
                              logsumexp_weight=loss_cfg["logsumexp_weight"], bc_weight=loss_cfg["bc_weight"],
                              entropy_weight=loss_cfg.get("entropy_weight", 0.0), autocast=model.get("autocast")).to(device)

@@ -93,12 +93,12 @@ class EnsembleQ(nn.Module):
     """Q_k(s, a[, g_sel]) for k = 1..K → ``[K, B]``. ``a`` may be ``[B, A]`` (shared) or ``[K, B, A]`` (per member)."""
 
     def __init__(self, num_critics, obs_dim, act_dim, goal_dim, hidden, goal_dims=None, use_goal=False,
-                 impl="batched", device=None):
+                 impl="batched", device=None, init="torch"):
         super().__init__()
         self.use_goal = use_goal
         self.register_buffer("goal_idx", _goal_index(goal_dims, device) if use_goal and goal_dims is not None else None)
         g_in = (len(goal_dims) if goal_dims is not None else goal_dim) if use_goal else 0
-        self.net = EnsembleMLP(num_critics, obs_dim + act_dim + g_in, hidden, 1, impl=impl, device=device)
+        self.net = EnsembleMLP(num_critics, obs_dim + act_dim + g_in, hidden, 1, impl=impl, device=device, init=init)
 
     @property
     def num_critics(self) -> int:
@@ -189,10 +189,12 @@ class MSGLoss(LossModule):
         with _autocast(device, self.autocast):
             loc, scale = self.actor_net(obs, goal)
             dist = TanhGaussian(loc.float(), scale.float())
-            a_pi, logp_pi = dist.rsample_and_log_prob()
+            a_pi = dist.rsample()
+            logp_pi = dist.log_prob(a_pi)  # the authors' (acme's) log_prob of the sample: tail mass beyond ±0.999
             with torch.no_grad():
                 nloc, nscale = self.actor_net(nobs, goal)
                 a_next = TanhGaussian(nloc.float(), nscale.float()).sample((k,))  # [K, B, A]: one per member
+                a_cql = dist.sample((k,))  # [K, B, A]: the CQL term's policy action, one per member
             y = self.td_targets(td, a_next)
             q_data = self.q(obs, act, goal).float()  # [K, B]
             if self.td_weight == "uniform":
@@ -200,7 +202,7 @@ class MSGLoss(LossModule):
                 td_err = 0.5 * (w * (q_data - y).pow(2)).mean(-1)
             else:
                 td_err = 0.5 * (q_data - y).pow(2).mean(-1)
-            q_pi_c = self.q(obs, a_pi.detach(), goal).float()
+            q_pi_c = self.q(obs, a_cql, goal).float()
             cql = self.cql_alpha * (q_pi_c.mean(-1) - q_data.mean(-1))
             loss_q = (td_err + cql).sum()
             alpha = self.log_alpha.detach().exp()
@@ -212,7 +214,8 @@ class MSGLoss(LossModule):
                     q_pi = self.q(obs, a_pi, goal).float()
                 loss_actor = (alpha * logp_pi - lower_confidence_bound(q_pi, self.beta)).mean()
             lcb = lower_confidence_bound(q_pi.detach(), self.beta)
-            loss_alpha = -(self.log_alpha * (logp_pi.detach() + self.target_entropy)).mean()
+            # the authors' form: α · stopgrad(−log π − H_target), α = exp(log α) (gradient α·(−log π − H) in log α)
+            loss_alpha = (self.log_alpha.exp() * (-(logp_pi.detach() + self.target_entropy))).mean()
             if self.bc_phase:  # the temperature belongs to the LCB actor: frozen (zero gradient) during BC
                 loss_alpha = loss_alpha * 0.0
         return TensorDict(
@@ -238,13 +241,20 @@ class MSGLoss(LossModule):
 # ----------------------------------------------------------------------------------------------------------------
 # Profiles and the factory
 # ----------------------------------------------------------------------------------------------------------------
+# model.init → the scheme of every layer (algos.nets.INIT_SCHEMES). "authors" = jrl msg networks.py with the
+# README's networks_init_type="glorot_also_dist": VarianceScaling(1.0, "fan_avg", "truncated_normal") for the actor's
+# hidden layers, its NormalTanhDistribution head and every critic layer, biases zero.
+INITS = {"authors": "glorot_normal", "torch": "torch"}
+
+
 def _profile(*, steps, batch, eval_every, log_every, goals, num_critics, hidden, bc_steps, autocast, goal_dims,
              reward, terminate_at_goal, impl="auto", actor_lr=3e-5, alpha_lr=3e-4, tau=0.005):
     return {
         "train": {"steps": steps, "batch_size": batch, "eval_every": eval_every, "log_every": log_every},
         "sampler": {"goals": goals},
         "model": {"num_critics": num_critics, "critic_hidden": list(hidden), "actor_hidden": list(hidden),
-                  "goal_dims": goal_dims, "ensemble_impl": impl, "autocast": autocast},
+                  "goal_dims": goal_dims, "ensemble_impl": impl, "autocast": autocast, "init": "authors",
+                  "min_scale": 1e-2, "eval_action": "sample"},
         "optim": {"critic_lr": 3e-4, "actor_lr": actor_lr, "alpha_lr": alpha_lr},
         "loss": {"gamma": 0.99, "tau": tau, "cql_alpha": 0.1, "beta": -8.0, "td_weight": "uniform",
                  "bc_steps": bc_steps, "target_entropy": None, "init_alpha": 1.0, "reward": reward,
@@ -283,10 +293,15 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
     use_goal = algo == "msg_her"
     goal_dims = model.get("goal_dims") if use_goal else None
     impl = resolve_impl(model.get("ensemble_impl", "auto"), device)
+    # absent keys (records made before they existed) rebuild the networks and the policy those records had
+    init = model.get("init", "torch")
+    if init not in INITS:
+        raise ValueError(f"model.init must be one of {', '.join(INITS)}, got {init!r}")
     actor_net = ActorNet(obs_dim, goal_dim, act_dim, model["actor_hidden"], goal_dims=goal_dims, use_goal=use_goal,
-                         device=device)
+                         device=device, min_scale=model.get("min_scale"), hidden_init=INITS[init],
+                         head_init=INITS[init])
     qvalue = EnsembleQ(model["num_critics"], obs_dim, act_dim, goal_dim, model["critic_hidden"], goal_dims=goal_dims,
-                       use_goal=use_goal, impl=impl, device=device)
+                       use_goal=use_goal, impl=impl, device=device, init=INITS[init])
     loss = MSGLoss(actor_net, qvalue, gamma=loss_cfg["gamma"], cql_alpha=loss_cfg["cql_alpha"], beta=loss_cfg["beta"],
                    td_weight=loss_cfg["td_weight"], bc_steps=loss_cfg["bc_steps"],
                    target_entropy=loss_cfg.get("target_entropy"), init_alpha=loss_cfg["init_alpha"],
@@ -298,5 +313,6 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
         torch.optim.Adam([loss.log_alpha], lr=optim["alpha_lr"]),
     ]
     updater = SoftUpdate(loss, tau=loss_cfg["tau"])
-    return Agent(loss_module=loss, optimizers=optimizers, policy=make_actor(actor_net), target_updaters=[updater],
+    policy = make_actor(actor_net, eval_action=model.get("eval_action", "mode"), seed=int(cfg.get("seed", 0)))
+    return Agent(loss_module=loss, optimizers=optimizers, policy=policy, target_updaters=[updater],
                  on_step=loss.on_step)

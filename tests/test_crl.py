@@ -6,6 +6,7 @@ import copy
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -100,6 +101,46 @@ def test_actor_bc_term_is_data_log_likelihood():
     assert out["loss_actor"].item() == pytest.approx(-logp.mean().item(), rel=1e-5)
 
 
+def test_actor_bc_term_scores_saturated_data_actions_by_the_tail_mass():
+    """Dataset actions on the ±1 bounds: the BC term is acme's likelihood (log of the Gaussian mass beyond
+    ±atanh(0.999) per unit width), as contrastive_rl's learning.py calls networks.log_prob on them."""
+    _, agent = _agent(bc_weight=1.0)
+    loss, td = agent.loss_module, _batch()
+    td["action"][:5] = torch.tensor([1.0, -1.0])
+    out = loss(td)
+    loc, scale = loss.actor_net(td["observation"], td["goal"])
+    from scipy import stats
+    m, s, a = (x.detach().double().numpy() for x in (loc, scale, td["action"]))
+    edge, inside = math.atanh(0.999), a.clip(-0.999, 0.999)
+    dens = stats.norm.logpdf(np.arctanh(inside), m, s) - np.log1p(-inside ** 2)
+    right = stats.norm.logsf(edge, m, s) - math.log(1e-3)
+    left = stats.norm.logcdf(-edge, m, s) - math.log(1e-3)
+    logp = np.where(a >= 0.999, right, np.where(a <= -0.999, left, dens)).sum(-1)
+    assert out["loss_actor"].item() == pytest.approx(-logp.mean(), rel=1e-4)
+
+
+def test_authors_initialisation():
+    """contrastive_rl networks.py: φ/ψ Glorot uniform (fan_avg), the actor fan-in uniform, every bias zero."""
+    _, agent = _agent("quick")
+    critic = agent.loss_module.critic_network
+    for enc in (critic.sa_encoder, critic.g_encoder):
+        for w, b in zip(enc.weights, enc.biases):
+            fan_in, fan_out = w.shape[1], w.shape[2]
+            bound = math.sqrt(6 / (fan_in + fan_out))
+            assert w.abs().max() <= bound and w.abs().max() > 0.95 * bound
+            assert w.std().item() == pytest.approx(bound / math.sqrt(3), rel=0.1) and b.abs().max() == 0
+    for layer in agent.loss_module.actor_net.mlp:
+        if isinstance(layer, torch.nn.Linear):
+            bound = math.sqrt(3 / layer.in_features)
+            assert layer.weight.abs().max() <= bound and layer.weight.abs().max() > 0.9 * bound
+            assert layer.bias.abs().max() == 0
+    obs, goal = torch.randn(64, 4), torch.randn(64, 4)
+    loc, scale = agent.loss_module.actor_net(obs, goal)
+    raw = agent.loss_module.actor_net.mlp(torch.cat([obs, goal[:, :2]], -1))  # goal_dims = xy
+    assert torch.equal(loc, raw[:, :2])  # acme's NormalTanhDistribution: scale = softplus(x) + min_scale
+    assert torch.allclose(scale, torch.nn.functional.softplus(raw[:, 2:]) + 1e-6)
+
+
 def test_tanh_gaussian_matches_torch_transformed_distribution():
     torch.manual_seed(0)
     loc, scale = torch.randn(7, 2), torch.rand(7, 2) + 0.1
@@ -132,7 +173,9 @@ def test_profiles_follow_the_contract():
     for name, prof in crl.PROFILES.items():
         for section in ("train", "sampler", "model", "optim", "loss"):
             assert section in prof, (name, section)
-        assert prof["sampler"]["goals"] == {"goal": {"kind": "future", "gamma": 0.99}}
+        # the authors' goal law (contrastive_rl builder.py flatten_fn): geometric future within the episode, renormalised
+        assert prof["sampler"]["goals"] == {"goal": {"kind": "future", "gamma": 0.99, "truncate": True}}
+        assert prof["model"]["init"] == "authors" and prof["model"]["min_scale"] == 1e-6  # networks.py actor_min_std
     paper = crl.PROFILES["paper"]
     assert paper["train"]["batch_size"] == 1024 and paper["model"]["repr_dim"] == 16
     assert paper["model"]["critic_hidden"] == [1024, 1024] and paper["optim"]["eps"] == 1e-7

@@ -203,6 +203,51 @@ def test_cql_term_pushes_policy_actions_down_and_data_actions_up():
     assert g_cql[-1].abs().max() < 1e-6
 
 
+def test_cql_term_draws_one_policy_action_per_member():
+    """jrl msg learning.py: per_critic_loss (vmapped over members, each with its own key) samples the 'v1'
+    regulariser's policy action per member."""
+    _, agent = _agent(model={"num_critics": 8}, loss={"bc_steps": 0})
+    loss = agent.loss_module
+    calls = []
+    orig = loss.q
+
+    def spy(observation, action, goal=None):
+        calls.append(action)
+        return orig(observation, action, goal)
+
+    loss.q = spy
+    loss(_batch(16))
+    data_action, cql_action = calls[0], calls[1]
+    assert data_action.shape == (16, 2) and cql_action.shape == (8, 16, 2)
+    assert (cql_action.std(0) > 1e-4).all(), "members must not share one CQL action"
+    assert not cql_action.requires_grad
+
+
+def test_alpha_loss_has_the_authors_gradient():
+    """jrl msg learning.py alpha_loss_fn: α · stopgrad(−mean log π − H_target), α = exp(log α): the gradient in
+    log α is α (H − H_target) with H = −mean log π (the entropy metric)."""
+    _, agent = _agent(model={"num_critics": 4}, loss={"bc_steps": 0, "init_alpha": 2.5})
+    out = agent.loss_module(_batch(32))
+    g = torch.autograd.grad(out["loss_alpha"], agent.loss_module.log_alpha)[0]
+    assert g.item() == pytest.approx(2.5 * (out["entropy"].item() - (-2.0)), rel=1e-5)
+
+
+def test_actor_entropy_term_uses_the_authors_likelihood_of_its_samples():
+    """The LCB actor's α·log π(ã) is acme's log_prob of the sample (networks.log_prob(act_dists, acts)): with a
+    policy saturated beyond ±0.999 its value is the tail mass, not the pre-tanh density."""
+    _, agent = _agent(model={"num_critics": 4}, loss={"bc_steps": 0})
+    loss = agent.loss_module
+    with torch.no_grad():
+        loss.actor_net.mlp[-1].bias[:2] = 20.0  # loc ≈ 20: every sample saturates at +1
+    td = _batch(32)
+    out = loss(td)
+    loc, scale = loss.actor_net(td["observation"], td["goal"])
+    edge = torch.tensor(0.999, dtype=torch.float32).atanh().double()
+    tail = (torch.distributions.Normal(loc.double(), scale.double()).cdf(-edge).neg().add(1).log()
+            - torch.tensor(1e-3).log().double()).sum(-1)
+    assert out["entropy"].item() == pytest.approx(-tail.mean().item(), rel=1e-4)
+
+
 def test_bc_warmup_then_lcb_actor():
     _, agent = _agent(model={"num_critics": 8}, loss={"bc_steps": 3})
     loss, td = agent.loss_module, _batch(32)
@@ -332,6 +377,10 @@ def test_profiles_follow_the_contract_and_the_paper():
     assert msg.PROFILES["paper"]["sampler"]["goals"] == {"goal": {"kind": "eval_goal"}}
     her_goal = msg.HER_PROFILES["paper"]["sampler"]["goals"]["goal"]
     assert her_goal["kind"] == "mixture" and her_goal["gamma"] == 0.99 and her_goal["p_random"] > 0
+    for profiles in (msg.PROFILES, msg.HER_PROFILES):
+        for prof in profiles.values():  # jrl msg networks.py: min_scale=1e-2, sample_eval = sample, glorot_also_dist
+            assert prof["model"]["min_scale"] == 1e-2 and prof["model"]["eval_action"] == "sample"
+            assert prof["model"]["init"] == "authors"
     for p in (msg.PROFILES["paper"], msg.HER_PROFILES["paper"]):
         assert p["model"]["num_critics"] == 64 and p["model"]["critic_hidden"] == [256, 256, 256]
         assert p["optim"]["critic_lr"] == 3e-4 and p["optim"]["actor_lr"] == 3e-5
@@ -345,12 +394,28 @@ def test_make_agent_policies():
     td = _batch(6).select("observation", "goal")
     td2 = td.clone()
     td2["goal"] = td2["goal"] + 3.0
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        a_s1, a_s2 = single.policy(td.clone())["action"], single.policy(td2.clone())["action"]
-        a_h1, a_h2 = her.policy(td.clone())["action"], her.policy(td2.clone())["action"]
-    assert a_s1.shape == (6, 2) and a_s1.abs().max() <= 1
-    assert torch.equal(a_s1, a_s2), "single-goal MSG ignores the goal"
-    assert not torch.allclose(a_h1, a_h2), "MSG + HER conditions on the goal"
+    net_s, net_h = single.loss_module.actor_net, her.loss_module.actor_net
+    assert torch.equal(net_s(td["observation"], td["goal"])[0], net_s(td2["observation"], td2["goal"])[0]), \
+        "single-goal MSG ignores the goal"
+    assert not torch.allclose(net_h(td["observation"], td["goal"])[0], net_h(td2["observation"], td2["goal"])[0]), \
+        "MSG + HER conditions on the goal"
+    for agent, net in ((single, net_s), (her, net_h)):
+        # the authors evaluate with a sample (jrl msg networks.py: sample_eval = params.sample): a seeded sample
+        # even under DETERMINISTIC, the same after a reset for the same inputs, another for other inputs
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            agent.policy.module.reset(6)
+            a1 = agent.policy(td.clone())["action"]
+            a_next = agent.policy(td.clone())["action"]
+            agent.policy.module.reset(6)
+            a2 = agent.policy(td.clone())["action"]
+            agent.policy.module.reset(6)
+            a_other = agent.policy(td2.clone())["action"]
+        loc, scale = net(td["observation"], td["goal"])
+        assert a1.shape == (6, 2) and a1.abs().max() <= 1
+        assert torch.equal(a1, a2) and not torch.allclose(a1, a_next) and not torch.allclose(a1, torch.tanh(loc))
+        assert not torch.allclose(a_other, a1)
+        eps = (torch.atanh(a1) - loc) / scale  # a = tanh(loc + scale·ε)
+        assert eps.abs().max() < 6
     with pytest.raises(ValueError):
         msg.make_agent({**msg.PROFILES["smoke"], "algo": "crl"}, 4, 4, 2, "cpu")
 
@@ -391,3 +456,41 @@ def test_learns_on_tiny_maze_beats_untrained(algo, protocol, umaze_name, tmp_pat
     assert trained > untrained + 2 * se, (trained, untrained, se)
 
 
+
+
+# ---------------------------------------------------------------------------------------------- the authors' choices
+def test_authors_initialisation_glorot_truncated_normal_everywhere():
+    """jrl msg networks.py, networks_init_type="glorot_also_dist" (the README's command): every layer of the critics
+    and of the actor (its distribution head included) VarianceScaling(1.0, "fan_avg", "truncated_normal"), zero
+    biases: std √(2/(fan_in + fan_out)), truncated at 2/0.8796 of it."""
+    _, agent = _agent(model={"num_critics": 16, "critic_hidden": [256, 256]})
+    ens = agent.loss_module.qvalue_network.net
+    for w, b in zip(ens.weights, ens.biases):
+        std = (2 / (w.shape[1] + w.shape[2])) ** 0.5
+        assert w.std().item() == pytest.approx(std, rel=0.08) and w.abs().max() <= 2 * std / 0.8796 + 1e-6
+        assert b.abs().max() == 0
+    linears = [m for m in agent.loss_module.actor_net.mlp if isinstance(m, nn.Linear)]
+    for layer in linears:
+        std = (2 / (layer.in_features + layer.out_features)) ** 0.5
+        assert layer.weight.abs().max() <= 2 * std / 0.8796 + 1e-6 and layer.bias.abs().max() == 0
+    obs = torch.randn(50, 4)
+    loc, scale = agent.loss_module.actor_net(obs, None)
+    raw = agent.loss_module.actor_net.mlp(obs)
+    assert torch.allclose(scale, nn.functional.softplus(raw[:, 2:]) + 1e-2) and (scale >= 1e-2).all()
+
+
+def test_sampled_evaluation_is_reproducible_and_differs_from_the_mode():
+    """Real maze episodes: the sampled policy gives the same paths for the same evaluation seed whatever ran before
+    it (another protocol in between), other paths than tanh(loc)."""
+    from bench.tasks.maze2d import evaluate
+    from bench.tasks.maze2d.mazes import get_maze
+    umaze = get_maze("umaze")
+    _, agent = _agent("msg_her")
+    first = evaluate.paths(agent.policy, umaze, "multi_goal", 3, seed=4)["paths"]
+    evaluate.paths(agent.policy, umaze, "single_goal", 2, seed=9)
+    again = evaluate.paths(agent.policy, umaze, "multi_goal", 3, seed=4)["paths"]
+    assert (first == again).all(), "the same evaluation seed must give the same episodes"
+    mode = msg.make_actor(agent.loss_module.actor_net, eval_action="mode")
+    assert not (evaluate.paths(mode, umaze, "multi_goal", 3, seed=4)["paths"] == first).all()
+    other = msg.make_actor(agent.loss_module.actor_net, eval_action="sample", seed=1)  # another run seed
+    assert not (evaluate.paths(other, umaze, "multi_goal", 3, seed=4)["paths"] == first).all()
