@@ -27,3 +27,14 @@ def test_bad_names_exit_2_listing_valid(capsys, tmp_path):
     assert "valid:" in capsys.readouterr().err
     assert main(["build", "--maze", "umaze", "--size", "lots", "--root", str(tmp_path)]) == 2
     assert "invalid dataset size" in capsys.readouterr().err
+
+
+def test_no_adroit_notice_on_every_command():
+    """gymnasium-robotics prints a notice about AdroitHand rewards on import; no task uses those envs."""
+    import subprocess
+    import sys
+
+    code = ("from bench.tasks.maze2d.envs import make_env\nfrom bench.tasks.maze2d.mazes import get_maze\n"
+            "make_env(get_maze('umaze')).close()\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert "AdroitHand" not in out.stderr + out.stdout

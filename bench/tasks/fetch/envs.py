@@ -23,6 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from bench.tasks import gymnasium_robotics  # noqa: E402
 
 TASKS: dict[str, str] = {
     "reach": "FetchReach-v4",
@@ -78,10 +79,8 @@ def make_env(task: str, render: bool = True, size: int = FRAME_SIZE, hide_target
     ``hide_target=False``; the mocap crosshair always hidden."""
     if task not in TASKS:
         raise ValueError(f"unknown Fetch task {task!r}; valid: {', '.join(TASKS)}")
-    import gymnasium_robotics
-
     apply_mujoco4_shim()
-    gym.register_envs(gymnasium_robotics)
+    gym.register_envs(gymnasium_robotics())
     kwargs = {"default_camera_config": CAMERAS[task]}
     if render:
         kwargs.update(render_mode="rgb_array", width=size, height=size)

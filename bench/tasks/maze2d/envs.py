@@ -15,6 +15,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from bench.tasks import gymnasium_robotics
 from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, Maze
 
 
@@ -28,9 +29,8 @@ class Task:
 def make_env(maze: Maze, **kwargs):
     """A gymnasium-robotics PointMaze env (the unwrapped MuJoCo env; time limits are the caller's)."""
     import gymnasium as gym
-    import gymnasium_robotics
 
-    gym.register_envs(gymnasium_robotics)
+    gym.register_envs(gymnasium_robotics())
     return gym.make(maze.gym_id, **kwargs)
 
 
