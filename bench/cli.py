@@ -30,15 +30,22 @@ def _cmd_build(args) -> int:
     return 0
 
 
+def _rounded(value):
+    return round(value, 3) if isinstance(value, float) else value
+
+
 def _cmd_train(args) -> int:
     from bench.experiments import maze2d
     from bench.tasks.maze2d import datasets
 
     cfg = maze2d.resolve(args.algo, args.maze, args.profile, args.seed, args.set or [])
     datasets.ensure(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]), root=cfg["dataset"]["root"])
-    out = Path(args.out) if args.out else Path("results/scratch") / f"{args.algo}-{args.maze}-{args.profile}-seed{args.seed}.json"
+    from bench.core.records import config_hash
+
+    out = Path(args.out) if args.out else Path("results/scratch") / (
+        f"{args.algo}-{args.maze}-{args.profile}-seed{args.seed}-{config_hash(cfg)[:10]}.json")
     record = maze2d.run(cfg, out, quiet=args.quiet)
-    summary = {p: {k: v for k, v in m.items() if not isinstance(v, list)} for p, m in record["metrics"].items()}
+    summary = {p: {k: _rounded(v) for k, v in m.items() if not isinstance(v, list)} for p, m in record["metrics"].items()}
     print(json.dumps({"status": record["status"], "record": str(out), "failure": record["failure"],
                       "wall_time_s": round(record["wall_time_s"], 1), "metrics": summary}, indent=1))
     return 0 if record["status"] == "ok" else 1
@@ -64,14 +71,47 @@ def _cmd_rollouts(args) -> int:
 
 
 def _cmd_list(args) -> int:
+    if args.keys:
+        return _list_keys(args.keys, args.maze, args.profile)
     import algos
+    from bench.core.config import PROFILES
+    from bench.suites import suite as suites
+    from bench.tasks.fetch.data import TASK_NAMES
     from bench.tasks.maze2d.evaluate import PROTOCOLS
     from bench.tasks.maze2d.mazes import MAZES
 
-    print("algorithms:", ", ".join(algos.ALGORITHMS))
+    print("suites:", ", ".join(suites.available_suites()))
+    print("maze methods (qrl_maze2d):", ", ".join(algos.ALGORITHMS))
     print("mazes:", ", ".join(MAZES))
     print("protocols:", ", ".join(PROTOCOLS))
-    print("profiles: paper, quick, smoke")
+    vip = suites.load_suite("vip_offline_rl")
+    print("VIP-table methods (vip_offline_rl):", ", ".join(m["algo"] for m in vip["methods"]))
+    print("Fetch tasks:", ", ".join(TASK_NAMES))
+    print("profiles:", ", ".join(PROFILES))
+    print("settable keys of a method: python -m bench list --keys <method> [--maze M] [--profile P]")
+    return 0
+
+
+def _list_keys(method: str, column: str | None, profile: str) -> int:
+    """Every settable dotted key of ``method``'s resolved config, with its value and type."""
+    from bench.suites import runner
+    from bench.suites import suite as suites
+
+    vip = suites.load_suite("vip_offline_rl")
+    is_vip = method in [m["algo"] for m in vip["methods"]]
+    backend = runner.suite_backend(vip if is_vip else suites.load_suite("qrl_maze2d"))
+    cfg = backend.resolve(method, column or ("reach" if is_vip else "umaze"), profile, 0, [])
+
+    def walk(node, prefix):
+        for key, value in node.items():
+            if isinstance(value, dict) and value:
+                yield from walk(value, f"{prefix}{key}.")
+            else:
+                yield f"{prefix}{key}", value
+
+    for key, value in walk(cfg, ""):
+        kind = "any" if value is None else type(value).__name__
+        print(f"{key} = {json.dumps(value)}  ({kind})")
     return 0
 
 
@@ -97,6 +137,13 @@ def _cmd_perf(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bench", description=__doc__)
+    from importlib import metadata
+
+    try:
+        version = metadata.version("gcrl-bench")
+    except metadata.PackageNotFoundError:
+        version = "unknown (not installed)"
+    parser.add_argument("--version", action="version", version=f"gcrl-bench {version}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     build = sub.add_parser("build", help="generate maze datasets (D4RL maze2d recipe) as Minari datasets")
@@ -111,12 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
     build.set_defaults(func=_cmd_build)
 
     train = sub.add_parser("train", help="train and evaluate one run, write its record")
-    train.add_argument("--algo", required=True)
-    train.add_argument("--maze", required=True)
-    train.add_argument("--profile", default="quick")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--algo", required=True, help="method (python -m bench list)")
+    train.add_argument("--maze", required=True, help="umaze | medium | large")
+    train.add_argument("--profile", default="quick", help="paper | quick | smoke (default quick)")
+    train.add_argument("--seed", type=int, default=0, help="training seed (non-negative; default 0)")
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="dotted config override (repeatable)")
-    train.add_argument("--out", help="record path (default results/scratch/...)")
+    train.add_argument("--out", help="record path (default results/scratch/<algo>-<maze>-<profile>-seed<k>-<config "
+                                     "hash>.json: runs with other --set values never replace each other)")
     train.add_argument("--quiet", action="store_true")
     train.set_defaults(func=_cmd_train)
 
@@ -133,7 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
     rollouts.add_argument("--out", help="PNG path (default: beside the record, <stem>.rollouts.png)")
     rollouts.set_defaults(func=_cmd_rollouts)
 
-    listing = sub.add_parser("list", help="list algorithms, mazes, protocols, profiles")
+    listing = sub.add_parser("list", help="list suites, methods, mazes, tasks, protocols, profiles (or a method's keys)")
+    listing.add_argument("--keys", metavar="METHOD", help="print every settable config key of METHOD with its type")
+    listing.add_argument("--maze", help="the maze (or Fetch task) of --keys (default umaze / reach)")
+    listing.add_argument("--profile", default="quick", help="the profile of --keys (default quick)")
     listing.set_defaults(func=_cmd_list)
 
     try:

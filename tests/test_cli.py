@@ -38,3 +38,17 @@ def test_no_adroit_notice_on_every_command():
             "make_env(get_maze('umaze')).close()\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert "AdroitHand" not in out.stderr + out.stdout
+
+
+def test_list_shows_suites_vip_methods_and_a_methods_keys(capsys):
+    from bench.cli import main
+
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "suites: qrl_maze2d, vip_offline_rl" in out and "vip_rwr" in out and "pick_and_place" in out
+    assert main(["list", "--keys", "gcbc", "--profile", "smoke"]) == 0
+    keys = capsys.readouterr().out.splitlines()
+    assert any(k.startswith("train.steps = ") and k.endswith("  (int)") for k in keys)
+    assert "dataset.root = null  (any)" in keys
+    assert main(["list", "--keys", "vip_rwr"]) == 0
+    assert "policy.tau = " in capsys.readouterr().out

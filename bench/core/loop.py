@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 import platform
 import random
+import sys
 import traceback
 import warnings
 from dataclasses import dataclass, field
@@ -163,14 +164,16 @@ def train(agent, sample: Callable[[], object], steps: int, *, label: str, log_ev
 
     start, curve = checkpoint.restore(agent) if checkpoint is not None else (0, [])
     if start and not quiet:
-        print(f"{label}: resuming from the checkpoint at step {start} ({checkpoint.path})")
+        print(f"{label}: resuming from the checkpoint at step {start} ({checkpoint.path})", file=sys.stderr)
     tag = {"phase": phase} if phase else {}
     device = next((p.device for p in agent.loss_module.parameters()), torch.device("cpu"))
     first_bad = torch.full((), -1, dtype=torch.long, device=device)
     sums: dict[str, torch.Tensor] = {}
     log_every = max(int(log_every), 1)
+    from rich.console import Console
+
     progress = Progress(TextColumn(f"[bold]{label}[/]"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                        TextColumn("{task.fields[info]}"), disable=quiet)
+                        TextColumn("{task.fields[info]}"), disable=quiet, console=Console(stderr=True))
     with progress:
         bar = progress.add_task("train", total=steps, completed=start, info="")
         for step in range(start, steps):
