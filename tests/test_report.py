@@ -134,7 +134,7 @@ def test_markdown_table_layout_values_and_seed_numbers(populated):
     assert rows["MSG (#critic=64)"]["Single-Goal **Average**"].endswith("(1/3 mazes) · seed 105.80")
     # methods without modules keep their row with the seed's numbers
     assert rows["Diffuser"]["Single-Goal large"] == "not implemented · seed 7.98 ± 1.54"
-    assert rows["MPPI with GT Dynamics"]["Multi-Goal large"] == "not implemented · seed 8"
+    assert rows["MPPI with GT Dynamics"]["Multi-Goal large"] == "no runs · seed 8"  # implemented, none here
     assert rows["Contrastive RL"]["Single-Goal umaze"] == "failed (1 run) · seed 95.11 ± 46.23"
     assert rows["Contrastive RL"]["Single-Goal large"].startswith("no runs")   # its only record: another schema
     # exactly one bold cell per column that has values
@@ -227,21 +227,22 @@ def test_header_problems_failures_and_deviations(populated):
     assert "**profile**: `smoke`" in smoke and "runs: 1 ok, 0 failed" in smoke
 
 
-def test_report_cli_and_errors(populated, tmp_path):
+def test_report_cli_and_errors(populated, tmp_path, capsys):
     results, _ = populated
     parser = report.add_arguments(argparse.ArgumentParser())
     c = Console(file=io.StringIO())
-    assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(tmp_path / "r"),
-                                          "--profile", "smoke"]), console=c) == 0
-    assert (tmp_path / "r" / f"{SUITE}.md").is_file() and (tmp_path / "r" / f"{SUITE}.csv").is_file()
-    assert "No finished runs." in (tmp_path / "r" / f"{SUITE}.md").read_text()
-    c = Console(file=io.StringIO())
+    assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(results), "--profile", "smoke"]),
+                       console=c) == 0
+    assert (results / f"{SUITE}.md").is_file() and (results / f"{SUITE}.csv").is_file()
+    assert "**profile**: `smoke`" in (results / f"{SUITE}.md").read_text()
+    assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(tmp_path / "r")]), console=c) == 2
+    assert not (tmp_path / "r").exists()  # no records: an error, nothing written
+    capsys.readouterr()
     assert report.main(parser.parse_args(["--suite", "nope", "--results-dir", str(tmp_path)]), console=c) == 2
-    assert "qrl_maze2d" in c.file.getvalue()
-    c = Console(file=io.StringIO())
-    assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(tmp_path), "--profile", "x"]),
+    assert "qrl_maze2d" in capsys.readouterr().err
+    assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(results), "--profile", "x"]),
                        console=c) == 2
-    assert "paper, quick, smoke" in c.file.getvalue()
+    assert "paper, quick, smoke" in capsys.readouterr().err
 
 
 def test_report_reads_only_records(populated):
