@@ -30,6 +30,12 @@ def runner_config(record: dict) -> dict:
     return suite_backend(suite).resolve(record["algo"], record["maze"], record["profile"], record["seed"], overrides)
 
 
+# Methods whose training the fidelity pass (issue 14: the authors' goal laws, update orders, likelihoods) changes
+# after the schema-2 migration: their committed records may be stale until their rows are rerun; every other
+# method's records must stay current.
+FIDELITY_PASS = {"qrl", "crl", "msg", "msg_her"}
+
+
 def test_schema_is_2():
     assert SCHEMA_VERSION == 2
     assert all(rec["schema"] == 1 for rec in SCHEMA1.values())
@@ -41,21 +47,26 @@ def test_migrated_record_matches_todays_config_and_is_kept_by_a_sweep(key, tmp_p
     frozen = copy.deepcopy(old)
     new = migrate_record(old)
     assert old == frozen  # pure: the argument is untouched
+    # the migration reproduces the committed migrated record (checked against the resolvers when it was written)
+    suite, algo, maze, name = key.split("/")
+    committed = json.loads((REPO / "results" / "runs" / suite / algo / maze / f"{name}.json").read_text())
+    assert new["config"] == committed["config"] and new["config_hash"] == committed["config_hash"]
+    assert new["config_hash"] == new["runner"]["config_hash"] == config_hash(new["config"])
     cfg = runner_config(old)
-    assert new["config"] == canonical(cfg)
-    assert new["config_hash"] == new["runner"]["config_hash"] == config_hash(cfg)
+    if old["algo"] not in FIDELITY_PASS:  # and it is today's config: the renames map onto today's keys exactly
+        assert new["config"] == canonical(cfg)
+        assert new["config_hash"] == config_hash(cfg)
     assert new["schema"] == new["config"]["schema"] == 2
     # everything but the config, its hashes and the schema is as it was
     strip = lambda r: {k: v for k, v in r.items() if k not in ("config", "config_hash", "schema", "runner")}  # noqa: E731
     assert strip(new) == strip(old)
     assert {k: v for k, v in new["runner"].items() if k != "config_hash"} == \
            {k: v for k, v in old["runner"].items() if k != "config_hash"}
-    suite, algo, maze, name = key.split("/")
     path = suites.record_path(tmp_path, suite, algo, maze, old["profile"], old["seed"])
     write_json_atomic(path, old)
-    assert suites.classify_record(path, config_hash(cfg))[0] == "schema"  # unmigrated: a sweep would rerun it
+    assert suites.classify_record(path, config_hash(new["config"]))[0] == "schema"  # unmigrated: a sweep reruns it
     write_json_atomic(path, new)
-    assert suites.classify_record(path, config_hash(cfg))[0] == "ok"
+    assert suites.classify_record(path, config_hash(new["config"]))[0] == "ok"
 
 
 @pytest.mark.parametrize("key", sorted(SCHEMA1))
@@ -101,9 +112,13 @@ def test_bench_migrate_rewrites_in_place_and_counts(tmp_path, capsys):
 
 
 def test_committed_records_are_current_and_kept_by_a_sweep():
-    """Every committed record (results/runs) is at the current schema and its hash is today's resolved config's."""
+    """Every committed record (results/runs) is at the current schema with a hash of its own config; a sweep keeps
+    it (today's resolved config hashes the same) unless its method's training changed in the fidelity pass, and
+    then it is stale (rerun), never at another schema or corrupt."""
     paths = sorted((REPO / "results" / "runs").rglob("*.json"))
     assert len(paths) >= 101
     for path in paths:
         rec = json.loads(path.read_text())
-        assert suites.classify_record(path, config_hash(runner_config(rec)))[0] == "ok", path
+        assert rec["schema"] == SCHEMA_VERSION and rec["runner"]["config_hash"] == config_hash(rec["config"]), path
+        state = suites.classify_record(path, config_hash(runner_config(rec)))[0]
+        assert state == "ok" or (state == "stale" and rec["algo"] in FIDELITY_PASS), (path, state)
