@@ -6,9 +6,10 @@ to maximise it. Measurements and results: docs/methods/crl.md.
 
 Critic (twin, k = 1, 2; independent encoders): f_k(s, a, g) = φ_k(s, a)ᵀ ψ_k(g), with g = the goal state restricted to
 ``model.goal_dims`` (xy by default; ``None`` = the full state). For a batch of B transitions whose goals g_j are
-geometric future states of the same episode (P(Δ) ∝ 0.99^(Δ−1), Δ ≥ 1; sampler spec ``{"kind": "future",
-"gamma": 0.99}``), the logits are the B × B matrix L_k[i, j] = φ_k(s_i, a_i)ᵀ ψ_k(g_j): positives on the diagonal,
-the other goals of the batch are the negatives.
+geometric future states of the same episode, restricted to the episode's rest and renormalised (P(Δ) ∝ 0.99^(Δ−1),
+1 ≤ Δ ≤ the steps left; sampler spec ``{"kind": "future", "gamma": 0.99, "truncate": true}``, the authors' law), the
+logits are the B × B matrix L_k[i, j] = φ_k(s_i, a_i)ᵀ ψ_k(g_j): positives on the diagonal, the other goals of the
+batch are the negatives.
 
 ``loss.contrastive = "nce_binary"`` (default, the paper's NCE-binary)::
 
@@ -22,11 +23,16 @@ Actor (tanh-Gaussian π(a | s, g_sel), critic parameters detached)::
 
     ã_i ~ π(· | s_i, g_i)   (reparameterised)
     L_π = mean_i [ (1 − bc) · (α · log π(ã_i | s_i, g_i) − min_k f_k(s_i, ã_i, g_i)) + bc · (− log π(a_i | s_i, g_i)) ]
-with the batch's own future goals, bc = 0.05 and α = 0 (state inputs). Deterministic evaluation: tanh(loc).
+with the batch's own future goals, bc = 0.05 and α = 0 (state inputs). log π is acme's tanh-Gaussian likelihood
+(``algos.nets.clipped_tanh_normal_log_prob``: the density for |a_i| < 0.999, the log of the Gaussian mass beyond
+±atanh(0.999) per unit width for saturated actions), for the data actions and the samples alike; scale =
+softplus(x) + ``model.min_scale``. Evaluation: tanh(loc), the authors' ``sample_eval = mode()``.
 
 The twin critics are one ``algos.nets.EnsembleMLP`` each for φ and ψ (stacked weights, K = 2).
 
-Deviations:
+Deviations (authors' code: google-research ``contrastive_rl/`` — ``lp_contrastive.py`` (offline AntMaze settings),
+``contrastive/builder.py``, ``networks.py``, ``learning.py``, ``config.py``; acme ``jax/networks/distributional.py``;
+the side-by-side reading is in docs/methods/crl.md):
 
 | value | paper value | why |
 |---|---|---|
@@ -35,8 +41,13 @@ Deviations:
 | ``model.critic_hidden = model.actor_hidden = (256, 256)`` (quick) | (1024, 1024) | CPU budget: paper widths at batch 1024 are far too slow on one thread (docs/methods/crl.md). |
 | ``train.batch_size = 256`` (quick) | 1024 | CPU budget (B also sets the number of negatives, B − 1). |
 | ``model.goal_dims = [0, 1]`` (xy) | not stated for maze2d (AntMaze uses the xy goal indices) | Eval goals are [gx, gy, 0, 0]; set ``null`` for the full state. |
-| distribution: ``algos.nets.TanhGaussian`` in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian (acme, min scale 1e-3) | torchrl 0.15 ``TanhNormal`` host-syncs on every construction; scale = biased softplus + 1e-4. |
-| weights init: ``nn.Linear`` default (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default. |
+| goals ``{"kind": "future", "gamma": 0.99, "truncate": true}`` (all profiles) | the same: ``builder.py`` ``make_dataset_iterator.flatten_fn`` draws goal index j > i with P ∝ γ^(j−i) among the sampled episode's later observations (its last one included), i.e. truncated and renormalised | As the authors (not a deviation). |
+| batches: B transitions drawn uniformly with replacement | episodes drawn uniformly from reverb, every transition of an episode used once, spread over consecutive batches by the transpose-shuffle (one transition per episode per batch) | The suite's one sampler; the transition marginal is the same (uniform), the within-batch episode diversity is not. |
+| distribution: ``algos.nets.TanhGaussian`` (acme's ``TanhTransformedDistribution``), scale = softplus(x) + ``model.min_scale = 1e-6`` | acme ``NormalTanhDistribution(min_scale=actor_min_std)``, ``actor_min_std = 1e-6`` (``networks.py`` default; ``lp_contrastive.py`` does not override it), ``log_prob`` with the tail mass beyond ±0.999 | As the authors; own class because torchrl 0.15 ``TanhNormal`` host-syncs on every construction. The threshold's atanh is taken in float32 as in JAX. |
+| ``model.init = "authors"``: φ/ψ Glorot uniform, actor (hidden and head) fan-in uniform, biases zero | ``networks.py``: ``VarianceScaling(1.0, 'fan_avg', 'uniform')`` for the encoders, ``VarianceScaling(1.0, 'fan_in', 'uniform')`` for the actor MLP and ``NormalTanhDistribution``'s layers (acme's default), haiku's zero biases | As the authors; ``"torch"`` (``nn.Linear``'s default) is the former initialisation. |
+| loc and scale from one linear layer of 2·\|A\| outputs | two linear layers of \|A\| (``NormalTanhDistribution``) | The same function and the same initial distribution (fan-in of both is the hidden width). |
+| evaluation action tanh(loc) | ``sample_eval = params.mode()`` = tanh(loc) | As the authors. |
+| one backward, then both optimizers step | ``learning.py`` ``update_step``: actor and critic gradients both from the state before the step | The same update. |
 """
 from __future__ import annotations
 

@@ -10,7 +10,8 @@ Ensemble of K independently initialised Q-networks ``Q_k`` (K = 64), each with i
 
     y_k      = r + γ · m · Q̄_k(s', a'_k)                       (no entropy term in the target; y is detached)
     L_TD     = Σ_k 0.5 · mean_b[ w_kb · (Q_k(s_b, a_b) − y_kb)² ],   w_kb ~ U(0, 2) (``loss.td_weight="uniform"``)
-    L_CQL    = α_cql · Σ_k ( mean_b Q_k(s_b, ã_b) − mean_b Q_k(s_b, a_b) ),   ã ~ π(·|s) detached, α_cql = 0.1
+    L_CQL    = α_cql · Σ_k ( mean_b Q_k(s_b, ã_kb) − mean_b Q_k(s_b, a_b) ),   ã_k ~ π(·|s) detached, one per member,
+               α_cql = 0.1 (jrl's behavior_regularization_type "v1", num_cql_actions = 1)
     L_critic = L_TD + L_CQL
     (members are summed, so member k's gradient is exactly that of a standalone critic; Adam makes the 1/K of a
     plain mean irrelevant)
@@ -22,10 +23,17 @@ afterwards (lower confidence bound, population std over the ensemble, β = −8)
 
     LCB(s, ã) = mean_k Q_k(s, ã) + β · std_k Q_k(s, ã)
     L_π       = mean_b[ α · log π(ã_b | s_b) − LCB(s_b, ã_b) ],   ã = rsample (critic parameters detached)
-SAC-adaptive entropy temperature (after the warm-up; frozen during BC, whose saturated data actions drive the
-entropy far below the target and would inflate α; docs/methods/msg.md)::
+SAC-adaptive entropy temperature (after the warm-up; frozen during BC as in the authors' learner, whose α step is
+skipped while ``in_initial_bc_iters``)::
 
-    L_α = − mean_b[ log α · (log π(ã_b | s_b) + H_target) ],   H_target = −|A|
+    L_α = α · stopgrad(− mean_b log π(ã_b | s_b) − H_target),   α = exp(log α),   H_target = −|A|
+
+log π is acme's tanh-Gaussian likelihood (``algos.nets.clipped_tanh_normal_log_prob``: density for |a_i| < 0.999,
+the log of the Gaussian mass beyond ±atanh(0.999) per unit width for saturated actions), for the BC data actions and
+the actor's own samples alike (jrl calls ``networks.log_prob`` on both); scale = softplus(x) + ``model.min_scale``.
+Evaluation action (``model.eval_action = "sample"``): a sample of π, drawn from the policy's own generator, seeded
+from the run seed and each evaluation batch's observations and goals (``algos.nets.SeededSamplePolicy``);
+``"mode"`` acts with tanh(loc).
 
 Rewards / masks (``loss.reward``, ``loss.terminate_at_goal``), from the sampler's ``goal_next_reached``:
 ``"sparse"``: r = 1[goal reached at s'], m = 1 − 1[reached at s'] if terminate_at_goal else 1;
@@ -46,7 +54,9 @@ a Python loop over the same stacked weights (unbound once per call) is the alter
 it faster, and batched on CUDA, the standard GPU form; docs/methods/msg.md). ``model.autocast``: None (fp32) or
 "bf16"; ``loss.bc_steps``: length of the BC warm-up.
 
-Deviations:
+Deviations (authors' code: google-research ``jrl/`` — ``agents/msg/learning.py``, ``networks.py``, ``config.py``,
+``__init__.py``, ``README.md`` (the deep-ensembles command), ``data/d4rl.py``; acme ``jax/networks/distributional.py``;
+the side-by-side reading is in docs/methods/msg.md):
 
 | value | paper value | why |
 |---|---|---|
@@ -57,16 +67,23 @@ Deviations:
 | ``loss.tau = 0.05`` (quick) | 0.005 | A sparse reward must travel the goal's horizon through the EMA target, too slowly at τ = 0.005 in a short run (docs/methods/msg.md). |
 | ``loss.bc_steps = 1,500`` (quick) / ``5`` (smoke) | 50,000 | Warm-up scaled with the budget (10 % of the run; the paper's is 2.3 %). |
 | ``model.autocast = None`` (fp32, all profiles) | fp32 | bf16 autocast ("bf16") is available but measured slower on this CPU (docs/methods/msg.md). |
-| ``loss.init_alpha = 1.0``, ``optim.alpha_lr = 3e-4`` (quick: 3e-3) | not verifiable (acme SAC defaults) | SAC defaults; at 3e-4 log α moves too slowly for a 15k-step run. |
+| ``loss.init_alpha = 1.0``, ``optim.alpha_lr = 3e-4``, H_target = −\|A\|, L_α = α·stopgrad(−log π − H), frozen during BC | the same: ``learning.py`` (log α = 0, ``optax.adam(3e-4)``, ``alpha_loss_fn``, the α step skipped while ``in_initial_bc_iters``), ``__init__.py`` (``target_entropy_from_env_spec``) | As the authors. |
+| ``optim.alpha_lr = 3e-3`` (quick) | 3e-4 | At 3e-4 log α moves too slowly for a 15k-step run (docs/methods/msg.md). |
 | ``optim.actor_lr = 3e-4`` (quick) | 3e-5 | At 3e-5 a short run's actor stays at its BC initialisation (docs/methods/msg.md). |
 | ``loss.td_weight = "uniform"`` (w ~ U(0, 2)) | U(0, 2) | As published; "none" gives w ≡ 1 (the authors report no difference). |
 | member reduction: Σ_k of per-member means | per-member losses | Each member gets the gradient of a standalone critic; with Adam a 1/K factor would not matter. |
 | ``model.goal_dims = [0, 1]`` (xy; HER) | n/a | Eval goals are [gx, gy, 0, 0]; xy matches the success test. |
-| ``loss.reward = "sparse"``, ``loss.terminate_at_goal = True`` (HER) | not verifiable | Q = discounted probability of reaching g; "minus_one" is the alternative. |
-| goal mixture (HER): ``sampler.goals.goal`` current 0.1, future 0.6, random 0.3 | not verifiable | Configurable via ``sampler.goals.goal.*``. |
+| ``loss.reward = "sparse"``, ``loss.terminate_at_goal = True`` (HER) | none (jrl is not goal-conditioned) | Q = discounted probability of reaching g; "minus_one" is the alternative. |
+| goal mixture (HER): ``sampler.goals.goal`` current 0.1, future 0.6 (geometric γ = 0.99, clipped to the episode's end), random 0.3 | none: jrl has no goal relabelling (``data/d4rl.py`` feeds shuffled (s, a, r, s') tuples; nothing in ``agents/msg`` reads a goal), and the QRL authors' code (quasimetric-rl) has no MSG | Both codes are silent; OGBench's mixture (its ``GCDataset`` clips the future offset) is kept. Configurable via ``sampler.goals.goal.*``; the mixture has no truncated form in the sampler. |
 | value target: hand-written y_k | TorchRL TD0 estimator | TD0's estimator takes one next action per sample; MSG needs one per member. |
-| distribution: ``TanhGaussian`` (``algos.nets``) in a TorchRL ``ProbabilisticActor`` | tanh-Gaussian | torchrl 0.15 ``TanhNormal`` host-syncs at every construction; same math without it. |
-| weights init: ``nn.Linear`` default per member (U(±1/√fan_in)) | haiku default (truncated normal, zero bias) | PyTorch default; members independent. |
+| distribution: ``TanhGaussian`` (``algos.nets``, acme's ``TanhTransformedDistribution``), scale = softplus(x) + ``model.min_scale = 1e-2`` | ``networks.py``: ``NormalTanhDistribution(min_scale=1e-2)``; ``log_prob`` with the tail mass beyond ±0.999 | As the authors; own class because torchrl 0.15 ``TanhNormal`` host-syncs at every construction. |
+| ``model.init = "torch"`` (quick: ``nn.Linear``'s U(±1/√fan_in) weights and biases) | Glorot truncated normal | Measured: the quick run shortened to 5,000 steps on the 30k umaze set (tests/test_msg.py's slow check, seed 0) learned nothing with the authors' init (single-goal −17.3, 0 % success, against 3.4 untrained) and learned with ``nn.Linear``'s (55.9, 97 %); commands in docs/methods/msg.md. |
+| ``model.init = "authors"`` (paper, smoke): every layer (critics, actor, its head) Glorot truncated normal, biases zero; members independent | ``networks_init_type = "glorot_also_dist"`` (README command and ``config.py`` default): ``VarianceScaling(1.0, "fan_avg", "truncated_normal")``, ``b_init = zeros`` | As the authors; ``"torch"`` (``nn.Linear``'s default) is the former initialisation. |
+| ``model.eval_action = "sample"``: a seeded sample of π | ``networks.py``: ``sample_eval = params.sample(seed=key)`` (the ``mode()`` line is commented out) | As the authors' law; the noise comes from a torch generator seeded from the run seed and each batch's inputs, not from JAX keys, so the draws differ and the episodes are reproducible from the record. |
+| CQL policy action: one per member | ``learning.py`` ``per_critic_loss`` (vmapped over members, each with its own key) | As the authors. |
+| one critic per member (no double Q) | ``use_double_q=False`` (README command; True only for the locomotion tasks) | As the authors. |
+| batches: drawn uniformly with replacement | ``data/d4rl.py``: ``shuffle(N).repeat().batch(256)`` (shuffled epochs) | The suite's one sampler; same marginal. |
+| one backward, then every optimizer steps | ``learning.py`` ``_full_update_step``: critics from the state's actor, actor from the state's critics (before their step), α from the actor step's log π | The same update. |
 """
 from __future__ import annotations
 
@@ -248,12 +265,12 @@ INITS = {"authors": "glorot_normal", "torch": "torch"}
 
 
 def _profile(*, steps, batch, eval_every, log_every, goals, num_critics, hidden, bc_steps, autocast, goal_dims,
-             reward, terminate_at_goal, impl="auto", actor_lr=3e-5, alpha_lr=3e-4, tau=0.005):
+             reward, terminate_at_goal, impl="auto", actor_lr=3e-5, alpha_lr=3e-4, tau=0.005, init="authors"):
     return {
         "train": {"steps": steps, "batch_size": batch, "eval_every": eval_every, "log_every": log_every},
         "sampler": {"goals": goals},
         "model": {"num_critics": num_critics, "critic_hidden": list(hidden), "actor_hidden": list(hidden),
-                  "goal_dims": goal_dims, "ensemble_impl": impl, "autocast": autocast, "init": "authors",
+                  "goal_dims": goal_dims, "ensemble_impl": impl, "autocast": autocast, "init": init,
                   "min_scale": 1e-2, "eval_action": "sample"},
         "optim": {"critic_lr": 3e-4, "actor_lr": actor_lr, "alpha_lr": alpha_lr},
         "loss": {"gamma": 0.99, "tau": tau, "cql_alpha": 0.1, "beta": -8.0, "td_weight": "uniform",
@@ -271,7 +288,7 @@ PROFILES = {
                       reward="sparse", terminate_at_goal=False),
     "quick": _profile(steps=15_000, batch=256, eval_every=5_000, log_every=250, goals=_SINGLE_GOAL,
                       num_critics=8, hidden=(256, 256), bc_steps=1_500, autocast=None, goal_dims=None,
-                      reward="sparse", terminate_at_goal=False, actor_lr=3e-4, alpha_lr=3e-3, tau=0.05),
+                      reward="sparse", terminate_at_goal=False, actor_lr=3e-4, alpha_lr=3e-3, tau=0.05, init="torch"),
     "smoke": _profile(steps=20, batch=32, eval_every=10, log_every=5, goals=_SINGLE_GOAL,
                       num_critics=4, hidden=(32, 32), bc_steps=5, autocast=None, goal_dims=None,
                       reward="sparse", terminate_at_goal=False),

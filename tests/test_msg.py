@@ -380,7 +380,7 @@ def test_profiles_follow_the_contract_and_the_paper():
     for profiles in (msg.PROFILES, msg.HER_PROFILES):
         for prof in profiles.values():  # jrl msg networks.py: min_scale=1e-2, sample_eval = sample, glorot_also_dist
             assert prof["model"]["min_scale"] == 1e-2 and prof["model"]["eval_action"] == "sample"
-            assert prof["model"]["init"] == "authors"
+        assert profiles["paper"]["model"]["init"] == "authors" and profiles["quick"]["model"]["init"] == "torch"
     for p in (msg.PROFILES["paper"], msg.HER_PROFILES["paper"]):
         assert p["model"]["num_critics"] == 64 and p["model"]["critic_hidden"] == [256, 256, 256]
         assert p["optim"]["critic_lr"] == 3e-4 and p["optim"]["actor_lr"] == 3e-5
