@@ -26,7 +26,7 @@ import torch
 from mujoco import rollout as mj_rollout
 
 from bench.tasks.maze2d.envs import make_env
-from bench.tasks.maze2d.evaluate import MAX_BATCH, run_episodes
+from bench.tasks.maze2d.evaluate import run_episodes
 from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, Maze, cell_distances
 
 VELOCITY_LIMIT = 5.0  # gymnasium_robotics PointEnv._clip_velocity
@@ -217,16 +217,10 @@ class PlannerPolicy(torch.nn.Module):
 
 
 def run_planner_episodes(policy: PlannerPolicy, maze: Maze, tasks: list, seed: int) -> dict[str, np.ndarray]:
-    """``evaluate.run_episodes`` for a stateful planner: the same batches, start states and seeds, with the
-    planner's warm start cleared before each batch of episodes."""
+    """``evaluate.run_episodes`` for a planner policy: the same batches, start states and seeds (run_episodes clears
+    the planner's warm start before each batch through its ``reset``)."""
     from tensordict.nn import TensorDictModule
 
     module = TensorDictModule(policy, in_keys=["observation", "goal"], out_keys=["action"])
-    returns, successes = [], []
-    for start in range(0, len(tasks), MAX_BATCH):
-        chunk = tasks[start:start + MAX_BATCH]
-        policy.reset(len(chunk))
-        result = run_episodes(module, maze, chunk, seed=seed + start)
-        returns.append(result["returns"])
-        successes.append(result["successes"])
-    return {"returns": np.concatenate(returns), "successes": np.concatenate(successes)}
+    result = run_episodes(module, maze, tasks, seed=seed)
+    return {"returns": result["returns"], "successes": result["successes"]}
