@@ -139,6 +139,15 @@ def _curve_point(metrics: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------ run
+def new_record(cfg: dict, name: str, manifest: dict) -> dict:
+    """A run's record before it has results (docs/interfaces.md), trained or planned alike."""
+    return {"schema": SCHEMA_VERSION, "status": "running", "algo": cfg["algo"], "maze": cfg["maze"],
+            "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "config_hash": config_hash(cfg),
+            "dataset": {"name": name, "flat_sha256": manifest["flat_sha256"]}, "metrics": {}, "curve": [],
+            "failure": None, "versions": package_versions(), "device": loop.device_description(cfg["device"]),
+            "threads": int(cfg["threads"]), "resumed_from_step": 0}
+
+
 def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     """Train and evaluate one configuration; write and return its result record."""
     record_path = Path(record_path)
@@ -173,11 +182,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     label = f"{cfg['algo']}-{cfg['maze']}-{cfg['profile']}-seed{cfg['seed']}"
     logger = loop.make_logger(cfg["logger"]["backend"], label, work_dir / "logs", cfg)
 
-    record = {"schema": SCHEMA_VERSION, "status": "running", "algo": cfg["algo"], "maze": cfg["maze"],
-              "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "config_hash": cfg_hash,
-              "dataset": {"name": name, "flat_sha256": manifest["flat_sha256"]}, "metrics": {}, "curve": [],
-              "failure": None, "versions": package_versions(), "device": loop.device_description(device),
-              "threads": int(cfg["threads"]), "resumed_from_step": 0}
+    record = new_record(cfg, name, manifest)
     steps = int(train["steps"])
     try:
         curve, record["resumed_from_step"] = loop.train(
@@ -262,11 +267,8 @@ def run_planner(cfg: dict, module, maze: Maze, record_path: Path, name: str, man
         print(f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}: planning ({', '.join(cfg['eval']['protocols'])}; "
               f"{cfg['eval']['episodes']} episodes each)", file=sys.stderr)
     local_ref = manifest["reference_scores"]["local"]
-    record = {"schema": SCHEMA_VERSION, "status": "ok", "algo": cfg["algo"], "maze": cfg["maze"],
-              "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "config_hash": config_hash(cfg),
-              "dataset": {"name": name, "flat_sha256": manifest["flat_sha256"]}, "curve": [], "failure": None,
-              "versions": package_versions(), "device": loop.device_description(cfg["device"]),
-              "threads": int(cfg["threads"]), "resumed_from_step": 0, "train_steps_done": 0}
+    record = new_record(cfg, name, manifest)
+    record.update(status="ok", train_steps_done=0)
     eval_started = time.perf_counter()
     record["metrics"] = evaluate_all(policy, cfg, maze, int(cfg["eval"]["episodes"]), local_ref, cfg["device"])
     record["eval_s"] = time.perf_counter() - eval_started
