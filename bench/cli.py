@@ -38,12 +38,16 @@ def _cmd_train(args) -> int:
     from bench.experiments import maze2d
     from bench.tasks.maze2d import datasets
 
-    cfg = maze2d.resolve(args.algo, args.maze, args.profile, args.seed, args.set or [])
-    datasets.ensure(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]), root=cfg["dataset"]["root"])
-    from bench.core.records import config_hash
+    from bench.core.records import RUN_DISK_BYTES, check_writable, config_hash
 
+    cfg = maze2d.resolve(args.algo, args.maze, args.profile, args.seed, args.set or [])
     out = Path(args.out) if args.out else Path("results/scratch") / (
         f"{args.algo}-{args.maze}-{args.profile}-seed{args.seed}-{config_hash(cfg)[:10]}.json")
+    try:  # a full disk or an unwritable destination fails here, before the data is built or a step is trained
+        check_writable(out.parent, RUN_DISK_BYTES, what="--out folder")
+    except OSError as error:
+        raise ValueError(str(error)) from None
+    datasets.ensure(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]), root=cfg["dataset"]["root"])
     record = maze2d.run(cfg, out, quiet=args.quiet)
     summary = {p: {k: _rounded(v) for k, v in m.items() if not isinstance(v, list)} for p, m in record["metrics"].items()}
     print(json.dumps({"status": record["status"], "record": str(out), "failure": record["failure"],
@@ -222,6 +226,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except KeyboardInterrupt:  # one line, not a traceback: what is finished stays, what is partial is redone
+        print("interrupted: finished datasets, records and checkpoints are kept, nothing half-written is trusted; "
+              "run the same command again to go on", file=sys.stderr)
+        return 130
     except (ValueError, KeyError) as error:
         message = error.args[0] if error.args else str(error)
         print(f"error: {message}", file=sys.stderr)

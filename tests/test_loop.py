@@ -40,7 +40,8 @@ def test_loop_learns_and_logs_interval_means():
     assert torch.allclose(agent.loss_module.weight.detach(), torch.tensor([1.0, -2.0, 0.5]), atol=0.1)
 
 
-def test_killed_run_resumes_exactly(tmp_path):
+@pytest.mark.parametrize("killed_at, resumed_at", [(62, 50), (80, 75)])  # 75: inside a log interval
+def test_killed_run_resumes_exactly(tmp_path, killed_at, resumed_at):
     agent, sample, generator = make()
     reference, _ = loop.train(agent, sample, 100, label="t", log_every=10, quiet=True)
     expected = agent.loss_module.weight.detach().clone()
@@ -49,7 +50,7 @@ def test_killed_run_resumes_exactly(tmp_path):
     checkpoint = loop.Checkpoint(tmp_path / "ckpt.pt", 25, "hash-a", generators=[generator])
 
     def kill(step):
-        if step == 62:
+        if step == killed_at:
             raise KeyboardInterrupt
     agent.on_step = kill
     with pytest.raises(KeyboardInterrupt):
@@ -58,7 +59,7 @@ def test_killed_run_resumes_exactly(tmp_path):
     agent, sample, generator = make(seed=123)  # a new process: other initial weights and generator state
     checkpoint = loop.Checkpoint(tmp_path / "ckpt.pt", 25, "hash-a", generators=[generator])
     curve, start = loop.train(agent, sample, 100, label="t", log_every=10, checkpoint=checkpoint, quiet=True)
-    assert start == 50
+    assert start == resumed_at
     assert torch.equal(agent.loss_module.weight.detach(), expected)
     assert curve == reference
 

@@ -186,7 +186,7 @@ def test_aggregates_are_stratified_bootstrap_iqm(populated):
     per_maze = [[fake_score("qrl", mz, s, "single_goal") for s in range(3)] for mz in ("umaze", "medium", "large")]
     est = stats.stratified_bootstrap_ci(per_maze, stats.iqm, reps=2000)
     line = next(l for l in md.splitlines() if l.startswith("| QRL | single-goal |"))
-    assert est.fmt(2) in line and f"| 9 |" in line
+    assert est.fmt(2) in line and "| 9 |" in line
     assert stats.iqm(np.concatenate(per_maze)) == pytest.approx(est.value)
     assert "Stratified bootstrap" in md
 

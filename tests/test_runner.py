@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 from rich.console import Console
 
+from bench.core.artifacts import ArtifactError
+from bench.core import records as core_records
 from bench.suites import executors
 from bench.suites import runner
 from bench.suites import suite as suites
@@ -70,6 +72,8 @@ def fake_job(cfg: dict, record_path: str) -> dict:
     time.sleep(float(cfg["fake"]["sleep"]))
     if (marker / f"crash-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists():
         raise RuntimeError("simulated crash")
+    if (marker / f"damaged-data-{cfg['maze']}").exists():
+        raise ArtifactError(f"dataset of {cfg['maze']} does not match its manifest; rebuild it with: make data")
     t0 = time.time()
     status, failure, metrics = "ok", None, {}
     if (marker / f"nan-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists():
@@ -87,7 +91,7 @@ def fake_job(cfg: dict, record_path: str) -> dict:
            "versions": {"torch": torch.__version__}, "device": "cpu", "threads": torch.get_num_threads(),
            "config_hash": "bench.experiments.maze2d's own", "cfg_threads": cfg["threads"],
            "wall_time_s": time.time() - t0 + 1.0}
-    runner.write_atomic(record_path, rec)
+    core_records.write_record(record_path, rec)  # looked up at call time: tests patch the write
     return rec
 
 
@@ -278,6 +282,44 @@ def test_failed_runs_are_kept_and_retried_only_on_request(tmp_path):
                                   "--retry-failed", "--executor", "serial"), backend=FAKE, console=quiet()) == 0
     assert sorted(calls(tmp_path)[n:]) == ["gcbc/medium/seed0", "gcbc/umaze/seed1"]
     assert all(r["status"] == "ok" for r in records_on_disk(tmp_path).values())
+
+
+def test_a_failed_run_whose_cause_is_gone_reruns_without_a_flag(tmp_path, monkeypatch):
+    (tmp_path / "damaged-data-umaze").touch()   # an input fault: ArtifactError
+    (tmp_path / "crash-gcbc-medium-0").touch()  # a fault of the run itself
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "1", "--executor", "serial")
+    assert runner.main(args, backend=FAKE, console=quiet()) == 1
+    recs = records_on_disk(tmp_path)
+    assert recs["gcbc/umaze/seed0"]["failure"]["cause"] == "inputs"
+    assert recs["gcbc/medium/seed0"]["failure"]["cause"] == "run"
+    # the data is still damaged: the input failure is tried again (and fails again), the crash is kept and says why
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c) == 1
+    assert calls(tmp_path) == ["gcbc/umaze/seed0", "gcbc/medium/seed0", "gcbc/umaze/seed0"]
+    out = console_text(c)
+    assert "gcbc/umaze/seed0: failed before, rerunning: it failed on its inputs (ArtifactError: dataset" in out
+    assert "gcbc/medium/seed0: failed: RuntimeError: simulated crash" in out and "would" in out
+    # the data is rebuilt: a plain rerun heals the hole; the crash stays kept
+    (tmp_path / "damaged-data-umaze").unlink()
+    assert runner.main(args, backend=FAKE, console=quiet()) == 0
+    assert calls(tmp_path)[3:] == ["gcbc/umaze/seed0"]
+    assert records_on_disk(tmp_path)["gcbc/umaze/seed0"]["status"] == "ok"
+    assert len(list((tmp_path / "results").rglob("umaze/smoke-seed0.json.superseded-*"))) == 2  # failures kept aside
+    # a code change is a possible cure: the crashed run reruns once the code differs from the failure's
+    (tmp_path / "crash-gcbc-medium-0").unlink()
+    monkeypatch.setattr(runner, "code_version", lambda: "another-commit")
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c) == 0
+    assert calls(tmp_path)[4:] == ["gcbc/medium/seed0"] and "the code changed since it failed" in console_text(c)
+
+
+def test_old_failed_records_are_read_by_their_reason():
+    assert suites.failure_cause({"failure": {"reason": "ArtifactError: dataset x is incomplete"}}) == "inputs"
+    assert suites.failure_cause({"failure": {"reason": "executor: BrokenProcessPool: died"}}) == "process"
+    assert suites.failure_cause({"failure": {"step": 7, "reason": "loss_bc is nan"}}) == "run"
+    rerun, why = suites.failed_verdict({"failure": {"phase": "train", "step": 7, "reason": "loss_bc is nan"},
+                                        "runner": {"code": "abc"}}, "abc")
+    assert not rerun and why == "failed at train step 7: loss_bc is nan"
 
 
 def test_partial_and_foreign_records_are_rerun(tmp_path):

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
-from bench.core.records import atomic_write, fsync_folder
+from bench.core.records import atomic_write, canonical, fsync_folder
 
 
 class ArtifactError(RuntimeError):
@@ -213,10 +213,30 @@ def scratch_dir(beside: str | os.PathLike) -> Iterator[Path]:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
+TIMING_KEYS = ("timing_s", "generation_steps_per_s")  # how long a build took, not what it built
+
+
+def keep_recorded_timing(manifest_path: str | os.PathLike, manifest: dict) -> dict:
+    """``manifest``, with the timing of the manifest already at ``manifest_path`` when everything else is equal: a
+    rebuild of the same contents leaves a committed manifest byte-identical (build speed is ``make perf``'s job)."""
+    try:
+        old = json.loads(Path(manifest_path).read_text())
+    except (OSError, ValueError):
+        return manifest
+    if not isinstance(old, dict) or any(k not in old for k in TIMING_KEYS if k in manifest):
+        return manifest
+    strip = lambda m: {k: v for k, v in m.items() if k not in TIMING_KEYS}  # noqa: E731
+    if json.dumps(strip(old), sort_keys=True) != json.dumps(strip(canonical(manifest)), sort_keys=True):
+        return manifest
+    return dict(manifest, **{k: old[k] for k in TIMING_KEYS if k in manifest})
+
+
 def publish(manifest_path: str | os.PathLike, manifest: dict, moves: dict) -> None:
     """Make a finished build the artefact, in the order that keeps :func:`state` honest: the old manifest goes
     first (from here a kill leaves files without a manifest: ``"incomplete"``), then each finished ``src`` of
-    ``moves`` (``{src: dst}``) is :func:`install`-ed over its ``dst``, then the new manifest is written, last."""
+    ``moves`` (``{src: dst}``) is :func:`install`-ed over its ``dst``, then the new manifest is written, last.
+    A rebuild of the same contents keeps the recorded timing (:func:`keep_recorded_timing`)."""
+    manifest = keep_recorded_timing(manifest_path, manifest)
     discard(manifest_path)
     for src, dst in moves.items():
         install(src, dst)

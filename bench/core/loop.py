@@ -115,31 +115,33 @@ class Checkpoint:
     config_hash: str
     generators: list[torch.Generator] = field(default_factory=list)  # every generator the run draws from
 
-    def save(self, step: int, agent, curve: list) -> None:
+    def save(self, step: int, agent, curve: list, window: dict | None = None) -> None:
+        """``window``: the loss sums of the log interval in progress (a checkpoint between two log points)."""
         state = {"step": step, "agent": agent.state_dict(), "torch_rng": torch.get_rng_state(),
                  "generators": [g.get_state() for g in self.generators], "curve": curve,
-                 "config_hash": self.config_hash}
+                 "config_hash": self.config_hash, "window": {k: float(v) for k, v in (window or {}).items()}}
         atomic_write(self.path, lambda handle: torch.save(state, handle), binary=True)
 
-    def restore(self, agent) -> tuple[int, list]:
-        """``(step, curve)`` of the saved state, loaded into ``agent`` and the generators; ``(0, [])`` when none."""
+    def restore(self, agent) -> tuple[int, list, dict]:
+        """``(step, curve, window)`` of the saved state, loaded into ``agent`` and the generators; ``(0, [], {})``
+        when none."""
         if not self.path.exists():
-            return 0, []
+            return 0, [], {}
         try:
             state = torch.load(self.path, weights_only=False)
             if state["config_hash"] != self.config_hash:
-                return 0, []
+                return 0, [], {}
             agent.load_state_dict(state["agent"])
             for generator, saved in zip(self.generators, state["generators"], strict=True):
                 generator.set_state(saved)
             torch.set_rng_state(state["torch_rng"])
-            return int(state["step"]), list(state["curve"])
+            return int(state["step"]), list(state["curve"]), dict(state.get("window") or {})
         except Exception as error:  # noqa: BLE001 - any unreadable checkpoint: set it aside, start again
             damaged = self.path.with_name(self.path.name + ".damaged")
             os.replace(self.path, damaged)
             warnings.warn(f"checkpoint {self.path} is unreadable ({type(error).__name__}: {error}); moved to "
                           f"{damaged.name}, starting from step 0", RuntimeWarning, stacklevel=2)
-            return 0, []
+            return 0, [], {}
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)
@@ -162,13 +164,15 @@ def train(agent, sample: Callable[[], object], steps: int, *, label: str, log_ev
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    start, curve = checkpoint.restore(agent) if checkpoint is not None else (0, [])
+    start, curve, window = checkpoint.restore(agent) if checkpoint is not None else (0, [], {})
     if start and not quiet:
         print(f"{label}: resuming from the checkpoint at step {start} ({checkpoint.path})", file=sys.stderr)
     tag = {"phase": phase} if phase else {}
     device = next((p.device for p in agent.loss_module.parameters()), torch.device("cpu"))
     first_bad = torch.full((), -1, dtype=torch.long, device=device)
-    sums: dict[str, torch.Tensor] = {}
+    # loss sums of the log interval in progress (restored exactly when a checkpoint fell inside one)
+    sums: dict[str, torch.Tensor] = {k: torch.tensor(v, dtype=torch.float32, device=device)
+                                     for k, v in window.items()}
     log_every = max(int(log_every), 1)
     from rich.console import Console
 
@@ -205,5 +209,5 @@ def train(agent, sample: Callable[[], object], steps: int, *, label: str, log_ev
                 _log(logger, point)
                 curve.append(point)
             if checkpoint is not None and checkpoint.every and (step + 1) % checkpoint.every == 0:
-                checkpoint.save(step + 1, agent, curve)
+                checkpoint.save(step + 1, agent, curve, sums)
     return curve, start

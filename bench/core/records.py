@@ -8,6 +8,10 @@ import hashlib
 import json
 import os
 import platform
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -17,6 +21,7 @@ SCHEMA_VERSION = 2  # docs/interfaces.md; bump when a record's meaning changes (
 # how a run executes, not what it computes: left out of the hash (``inputs``: where the records of the runs it
 # depends on lie; their config hashes are in ``needs``, which is hashed)
 EXECUTION_KEYS = ("threads", "inputs")
+RUN_DISK_BYTES = 64 * 2**20  # the room one run may need while it runs: record, kept weights, checkpoint, logs, picture
 VERSION_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium-robotics", "mujoco", "minari", "numpy")
 
 
@@ -70,14 +75,82 @@ def write_json_atomic(path: str | os.PathLike, payload: Any) -> None:
     atomic_write(path, lambda handle: json.dump(payload, handle, indent=1, default=str))
 
 
-def write_record(path: str | os.PathLike, record: dict) -> Path:
-    """Write a run's record; a failed one never replaces a record already at ``path`` (it goes beside it, as
-    ``<name>.failed.json``). Returns where it went."""
+class RecordNotWritten(OSError):
+    """A finished run's record could not be written where it belongs; it was printed and kept at ``kept``."""
+
+    def __init__(self, message: str, kept: Path | None):
+        super().__init__(message)
+        self.kept = kept
+
+
+def rescue_dirs() -> list[Path]:
+    """Where a record that cannot be written at its place is kept instead (first that takes it)."""
+    dirs = [Path(os.environ["BENCH_RESCUE_DIR"])] if os.environ.get("BENCH_RESCUE_DIR") else []
+    return dirs + [Path(tempfile.gettempdir()) / "gcrl-bench-unwritten", Path.home() / ".cache" / "gcrl-bench-unwritten"]
+
+
+def write_record(path: str | os.PathLike, record: dict, beside_existing: bool = True) -> Path:
+    """Write a run's record; returns where it went. A failed one never replaces a record already at ``path`` (it
+    goes beside it, as ``<name>.failed.json``) unless ``beside_existing`` is False (the runner re-stamping the
+    record its job just wrote). A record that cannot be written (disk full, read-only) is not lost: it is printed
+    in full on stderr and kept in the first of :func:`rescue_dirs` that takes it, and :class:`RecordNotWritten`
+    names both places."""
     path = Path(path)
-    if record.get("status") != "ok" and path.exists():
+    if beside_existing and record.get("status") != "ok" and path.exists():
         path = path.with_name(path.stem + ".failed.json")
-    write_json_atomic(path, record)
+    try:
+        write_json_atomic(path, record)
+    except OSError as error:
+        text = json.dumps(record, indent=1, default=str)
+        print(f"--- the record of {path} could not be written ({error}); here it is in full:\n{text}\n---",
+              file=sys.stderr)
+        kept = None
+        for folder in rescue_dirs():
+            target = folder / f"{path.parent.name}-{path.name}"
+            try:
+                write_json_atomic(target, record)
+            except OSError:
+                continue
+            kept = target
+            break
+        where = f"kept at {kept}" if kept else "printed above only (no rescue folder was writable)"
+        raise RecordNotWritten(f"record {path} could not be written ({error}); {where}; move it to {path} "
+                               f"once there is room", kept) from error
     return path
+
+
+def check_writable(folder: str | os.PathLike, need_bytes: int = 0, what: str = "results folder") -> None:
+    """Raise ``OSError`` with one line unless ``folder`` (created if missing) takes a durable file and has
+    ``need_bytes`` free: the check made before any work starts, so a full disk or a read-only / misnamed
+    destination fails at once rather than after training."""
+    folder = Path(folder)
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir():
+        raise OSError(f"{what} {folder} cannot be made: {existing} is a file, not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write(folder / ".write-probe", lambda handle: handle.write("probe\n"))
+        (folder / ".write-probe").unlink()
+    except OSError as error:
+        raise OSError(f"{what} {folder} is not writable ({error.strerror or error})") from None
+    free = shutil.disk_usage(folder).free
+    if free < need_bytes:
+        raise OSError(f"{what} {folder} has {free / 2**20:.0f} MiB free; this needs about {need_bytes / 2**20:.0f} "
+                      f"MiB; free some space or pass another folder")
+
+
+def code_version(root: str | os.PathLike | None = None) -> str:
+    """The suite's code as one string: the git commit, plus a digest of uncommitted changes to the code
+    (``bench``, ``algos``) when there are any; "unknown" outside a git checkout."""
+    root = Path(root) if root else Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=20, check=True).stdout.strip()
+        diff = subprocess.run(["git", "-C", str(root), "diff", "HEAD", "--", "bench", "algos"], capture_output=True,
+                              timeout=20, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + (f"+{hashlib.sha256(diff).hexdigest()[:12]}" if diff else "")
 
 
 def read_record(path: str | os.PathLike) -> dict | None:

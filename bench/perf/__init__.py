@@ -9,6 +9,7 @@ from pathlib import Path
 
 import torch
 
+from bench.core.records import atomic_write
 from bench.perf.common import gemm_peak_gflops
 
 GROUPS = {"foundation": "bench.perf.foundation", "qrl": "bench.perf.qrl", "crl_msg": "bench.perf.crl_msg",
@@ -80,9 +81,9 @@ def main(args) -> int:
             lines += _table(entry["rows"]) + [""]
     lines.append(f"This run's benchmark time: {time.perf_counter() - started:,.0f} s; {threads} threads.")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
+    atomic_write(out, lambda handle: handle.write("\n".join(lines) + "\n"))
     payload = {"gemm_peak_gflops": peak, "groups": {g: results[g]["rows"] for g in GROUPS if g in results},
                "meta": {g: {k: v for k, v in results[g].items() if k != "rows"} for g in GROUPS if g in results}}
-    out.with_suffix(".json").write_text(json.dumps(payload, indent=1, default=str))
+    atomic_write(out.with_suffix(".json"), lambda handle: handle.write(json.dumps(payload, indent=1, default=str)))
     print(f"wrote {out}")
     return 0

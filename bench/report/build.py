@@ -30,7 +30,7 @@ import argparse
 import sys
 from pathlib import Path
 
-
+from bench.core.records import atomic_write
 from bench.suites import suite as suites
 from bench.report.markdown import markdown
 from bench.report.tables import BOOTSTRAP_REPS, PROFILE_ORDER, load_records, load_seed_table, tidy
@@ -45,7 +45,7 @@ def generate(suite_name: str, results_dir: str | Path = "results", profile: str 
     seed = load_seed_table(suite)
     df = tidy(records, suite)
     csv_path = results_dir / f"{suite['name']}.csv"
-    df.to_csv(csv_path, index=False)
+    atomic_write(csv_path, lambda handle: df.to_csv(handle, index=False))  # a killed report: old or new, whole
     found = sorted({r.get("profile") for r in records if r.get("profile")},
                    key=lambda p: PROFILE_ORDER.index(p) if p in PROFILE_ORDER else 99)
     if profile is not None:
@@ -59,7 +59,7 @@ def generate(suite_name: str, results_dir: str | Path = "results", profile: str 
         recs = [r for r in records if r.get("profile") == p]
         md = markdown(suite, p, recs, problems, seed, results_dir, [o for o in found if o != p], reps=reps)
         path = results_dir / (f"{suite['name']}.md" if p == main_profile else f"{suite['name']}-{p}.md")
-        path.write_text(md)
+        atomic_write(path, lambda handle, text=md: handle.write(text))
         paths[p] = path
     if console is not None and (problems["corrupt"] or problems["schema"]):
         console.print(f"[yellow]{len(problems['corrupt'])} unreadable and {len(problems['schema'])} other-schema "

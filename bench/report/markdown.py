@@ -12,7 +12,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.suites import suite as suites
-from bench.report.plots import plot_bars, plot_curves
+from bench.report.plots import BARS_CAPTION, CURVES_CAPTION, plot_bars, plot_curves
 from bench.report.tables import (BOOTSTRAP_REPS, aggregate_rows, build_table, method_label, module_exists,
                                  table_markdown)
 
@@ -69,7 +69,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
           f"- **hardware**: {_hardware(records) if records else 'no runs'}",
           f"- **versions**: {_versions(records)}",
           f"- **total compute**: {_hours(compute)} (sum of the runs' wall_time_s, failed runs included)",
-          f"- **overrides** (`--set`): " + "; ".join(f"`{o}` ({n} runs)" for o, n in overrides.most_common()),
+          "- **overrides** (`--set`): " + "; ".join(f"`{o}` ({n} runs)" for o, n in overrides.most_common()),
           f"- **regenerate this report**: `{report_cmd}`"]
     cmds = [c for c in sweep_cmds if c]
     if cmds:
@@ -97,9 +97,12 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
     if bars or curves:
         L += ["## Plots", ""]
         if bars:
-            L += [f"![IQM per method with 95% CIs]({bars.relative_to(results_dir).as_posix()})", ""]
+            L += [f"![IQM per method with 95% CIs]({bars.relative_to(results_dir).as_posix()})", "",
+                  f"*{BARS_CAPTION}.*", ""]
         for maze, path in curves:
             L += [f"![learning curves, {maze}]({path.relative_to(results_dir).as_posix()})", ""]
+        if curves:
+            L += [f"*Learning curves: {CURVES_CAPTION}.*", ""]
     L += pictures_markdown(suite, records, results_dir)
     not_impl = [(n, r) for n, r in table["rows"].items() if r["status"] == "not implemented"]
     no_runs = [n for n, r in table["rows"].items() if r["status"] == "no runs"]
@@ -109,7 +112,8 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
         L += [f"- {n}: implemented, no finished runs at profile `{profile}`" for n in no_runs]
         L.append("")
     if failed:
-        L += ["## Failed runs", "", f"Rerun them with `--retry-failed`.", ""]
+        L += ["## Failed runs", "", "A plain sweep reruns those whose cause is gone (inputs rebuilt, a lost process, "
+              "changed code) and keeps the rest, saying why; `--retry-failed` reruns them all.", ""]
         for r in failed:
             reason = ((r.get("failure") or {}).get("reason") or "").strip().splitlines()
             step = (r.get("failure") or {}).get("step")

@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from bench.suites.suite import UsageError
+
 EXECUTORS = ("local", "submitit-local", "slurm", "ray", "serial")
 
 REPO_ROOT = str(Path(__file__).resolve().parents[1])
@@ -358,6 +360,10 @@ def plan_resources(n_runs: int, jobs: int | None = None, threads: int | None = N
     so threads default to 1; ``--jobs`` alone gives each run ``cpus // jobs`` threads, ``--threads`` alone gives
     ``cpus // threads`` jobs. Jobs are capped by the number of runs.
     """
+    for flag, value in (("--jobs", jobs), ("--threads", threads)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise UsageError(f"{flag} {value!r}: need a whole number of at least 1 (or leave it out: "
+                             f"{'one run per core' if flag == '--jobs' else 'one thread per run'})")
     cpus = cpus or available_cpus()
     if jobs is None and threads is None:
         threads = 1

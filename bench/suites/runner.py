@@ -8,7 +8,10 @@ resolved config it passed to the job) and ``runner`` (suite, method, protocols, 
 method's "Deviations" docstring section, so the report needs nothing but records).
 
 Resuming: before submitting, every planned run's record is classified (``bench.suites.suite.classify_record``:
-ok and failed are kept, stale / schema / corrupt records are moved aside and rerun, missing ones run).
+ok records are kept, stale / schema / corrupt records are moved aside and rerun, missing ones run). A failed
+record is kept when the same config, data and code would fail again, and rerun without a flag when its cause is
+gone (``bench.suites.suite.failed_verdict``: it failed on its inputs, its process was lost, or the code changed).
+Before any work the results folder is checked for room and write access (``bench.core.records.check_writable``).
 
 Interrupting (Ctrl-C) or a crash of the runner loses only runs in flight: every finished run's record is on disk.
 The job function and the config resolver are injectable (``Backend``), which is how tests drive the mechanics with a
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import importlib
 import importlib.util
 import json
@@ -32,12 +36,13 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-from bench.core.records import canonical, config_hash, package_versions, read_record
-from bench.core.records import write_json_atomic as write_atomic
+from bench.core.artifacts import ArtifactError
+from bench.core.records import (RUN_DISK_BYTES, RecordNotWritten, canonical, check_writable, code_version,
+                                config_hash, package_versions, read_record, write_json_atomic, write_record)
 from bench.suites import executors as ex
 from bench.suites.suite import (CLI, UsageError, available_suites, check_profile, classify_record, current_schema,
-                                deviations_section, load_suite, method_protocols, parse_seeds, record_hash, record_path, select_mazes,
-                                select_methods, supersede)
+                                deviations_section, failed_verdict, load_suite, method_protocols, parse_seeds,
+                                record_hash, record_path, select_mazes, select_methods, supersede)
 from bench.suites.ui import SweepUI
 
 DEFAULT_JOB = "bench.experiments.maze2d:run"
@@ -87,15 +92,38 @@ def summarize(rec: dict) -> dict:
                     break
     failure = rec.get("failure") or {}
     return {"status": rec.get("status"), "scores": scores, "wall_time_s": rec.get("wall_time_s"),
-            "reason": failure.get("reason") if isinstance(failure, dict) else str(failure)}
+            "reason": failure.get("reason") if isinstance(failure, dict) else str(failure),
+            "resumed_from_step": int(rec.get("resumed_from_step") or 0)}
 
 
-def failed_record(spec: RunSpec, reason: str, wall_time_s: float, step: int | None = None) -> dict:
+def failed_record(spec: RunSpec, reason: str, wall_time_s: float, step: int | None = None,
+                  cause: str = "run") -> dict:
+    """A failed record written by the runner; ``cause`` (``bench.suites.suite.FAILURE_CAUSES``) decides whether a
+    plain sweep reruns it."""
     return {"schema": current_schema(), "status": "failed", "algo": spec.algo, "maze": spec.maze,
             "profile": spec.profile, "seed": spec.seed, "config": spec.cfg, "metrics": {}, "curve": [],
-            "failure": {"step": step, "reason": reason}, "versions": package_versions(), "device": "cpu",
-            "threads": spec.threads, "wall_time_s": wall_time_s}
+            "failure": {"step": step, "reason": reason, "cause": cause}, "versions": package_versions(),
+            "device": "cpu", "threads": spec.threads, "wall_time_s": wall_time_s}
 
+
+def failure_cause_of(error: BaseException) -> str:
+    """The cause (``bench.suites.suite.FAILURE_CAUSES``) of a job's exception."""
+    if isinstance(error, ArtifactError):
+        return "inputs"
+    if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
+        return "disk"
+    return "run"
+
+
+def save_stamped(spec: RunSpec, rec: dict) -> dict:
+    """Stamp ``rec`` with the runner's keys and write it at the spec's record path; the run's summary. A record
+    that cannot be written is kept elsewhere (``write_record``) and summarised as ``not written``."""
+    rec["runner"] = runner_stamp(spec)
+    try:
+        write_record(spec.record_path, rec, beside_existing=False)
+    except RecordNotWritten as error:
+        return dict(summarize(rec), status="not written", reason=str(error))
+    return summarize(rec)
 
 
 def execute(spec: RunSpec) -> dict:
@@ -125,13 +153,17 @@ def execute(spec: RunSpec) -> dict:
             rec = read_record(path)
             if rec is None:
                 raise RuntimeError(f"job {spec.job} returned {type(rec).__name__} and wrote no readable record")
+    except RecordNotWritten as e:  # the job's own write failed: it was printed and kept; stamp the kept copy
+        kept = read_record(e.kept) if e.kept else None
+        if kept is not None:
+            kept["runner"] = runner_stamp(spec)
+            write_json_atomic(e.kept, kept)
+        return dict(summarize(kept or {}), status="not written", wall_time_s=time.time() - t0, reason=str(e))
     except Exception as e:  # noqa: BLE001 - every failure becomes a record
         tb = traceback.format_exc(limit=8)
-        rec = failed_record(spec, f"{type(e).__name__}: {e}\n{tb}", time.time() - t0)
+        rec = failed_record(spec, f"{type(e).__name__}: {e}\n{tb}", time.time() - t0, cause=failure_cause_of(e))
     rec.setdefault("wall_time_s", time.time() - t0)
-    rec["runner"] = runner_stamp(spec)
-    write_atomic(path, rec)
-    return summarize(rec)
+    return save_stamped(spec, rec)
 
 
 def runner_stamp(spec: RunSpec) -> dict:
@@ -213,6 +245,7 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
                command: str = "") -> Plan:
     specs, missing = [], []
     planned: dict[tuple, RunSpec] = {}
+    code = code_version()
     for method in with_dependencies(suite, methods):
         ok, reason = backend.implemented(method.get("algo"))
         if not ok:
@@ -247,7 +280,8 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
                     config_hash=config_hash(cfg),
                     record_path=str(record_path(results_dir, suite["name"], algo, maze, profile, seed)),
                     threads=threads, job=backend.job,
-                    runner_meta={"command": command, "deviations": deviations}, needs=needs)
+                    runner_meta={"command": command, "deviations": deviations, "code": code},
+                    needs=needs)
                 planned[(algo, maze, seed)] = spec
                 specs.append(spec)
     return Plan(specs, missing)
@@ -289,6 +323,8 @@ class SweepResult:
     superseded: list = dataclasses.field(default_factory=list)
     schema_mismatch: list = dataclasses.field(default_factory=list)
     kept_failed: list = dataclasses.field(default_factory=list)
+    retried_failed: list = dataclasses.field(default_factory=list)  # failed, but the cause is gone: rerun
+    not_written: list = dataclasses.field(default_factory=list)  # finished, record kept outside results/
     blocked: list = dataclasses.field(default_factory=list)  # not run: a dependency is not there
 
 
@@ -327,10 +363,8 @@ def run_specs(specs: list[RunSpec], executor: ex.Executor, ui: SweepUI | None = 
                     if rec is not None and record_hash(rec) == spec.config_hash:
                         summary = summarize(rec)
                     else:
-                        rec = failed_record(spec, f"executor: {type(e).__name__}: {e}", 0.0)
-                        rec["runner"] = runner_stamp(spec)
-                        write_atomic(spec.record_path, rec)
-                        summary = summarize(rec)
+                        summary = save_stamped(spec, failed_record(spec, f"executor: {type(e).__name__}: {e}", 0.0,
+                                                                   cause="process"))
                 results.append((spec, summary))
                 if ui:
                     ui.done(spec, summary)
@@ -358,6 +392,11 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     suite = load_suite(suite_name)
     backend = backend or suite_backend(suite)
     check_profile(suite, profile)
+    runs_folder = Path(results_dir) / "runs" / suite["name"]
+    try:
+        check_writable(runs_folder, what="--results-dir: folder")  # read-only, misnamed or full: fails here
+    except OSError as error:
+        raise UsageError(str(error)) from None
     seed_list = parse_seeds(seeds, suite.get("default_seeds", (0, 1, 2))) if not isinstance(seeds, list) else seeds
     chosen_methods = select_methods(suite, methods)
     chosen_mazes = select_mazes(suite, mazes)
@@ -373,7 +412,8 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
         console.print(f"[yellow]{display}: {reason} — listed in the report, not run")
 
     schema = current_schema()
-    todo = []
+    code = code_version()
+    todo, kept_why = [], []
     for spec in plan.specs:
         state, rec = classify_record(spec.record_path, spec.config_hash, schema)
         path = Path(spec.record_path)
@@ -381,10 +421,20 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
             console.print(f"{spec.key}: fresh run; the finished record moved to {supersede(path, rec).name}")
             todo.append(spec)
             continue
-        if state == "ok" or (state == "failed" and not retry_failed):
-            res.skipped += 1
-            if state == "failed":
+        if state == "failed" and not retry_failed:
+            rerun, why = failed_verdict(rec, code)
+            if rerun:
+                res.retried_failed.append(spec.key)
+                console.print(f"[yellow]{spec.key}: failed before, rerunning: {why}; the failed record moved to "
+                              f"{supersede(path, rec).name}")
+                todo.append(spec)
+            else:
+                res.skipped += 1
                 res.kept_failed.append(spec.key)
+                kept_why.append(f"{spec.key}: {why}")
+            continue
+        if state == "ok":
+            res.skipped += 1
             continue
         if state == "schema":
             res.schema_mismatch.append((spec.key, rec.get("schema")))
@@ -401,8 +451,12 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
             supersede(path, rec)
         todo.append(spec)
     if res.kept_failed:
-        console.print(f"[red]{len(res.kept_failed)} failed run(s) kept (rerun them with --retry-failed): "
-                      f"{', '.join(res.kept_failed[:8])}{' …' if len(res.kept_failed) > 8 else ''}")
+        console.print(f"[red]{len(res.kept_failed)} failed run(s) kept, as the same config, data and code would "
+                      f"fail again (rerun them anyway with --retry-failed):")
+        for line in kept_why[:8]:
+            console.print(f"[red]  {line}", highlight=False)
+        if len(kept_why) > 8:
+            console.print(f"[red]  … and {len(kept_why) - 8} more")
 
     if jobs is None and executor in ("slurm", "ray"):
         n_jobs = max(1, len(todo))  # the cluster schedules; this machine's core count is irrelevant
@@ -410,6 +464,10 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     console.print(f"suite {suite['name']}, profile {profile}, seeds {seed_list}: {len(plan.specs)} runs planned, "
                   f"{res.skipped} already done, {len(todo)} to run")
     if todo:
+        try:
+            check_writable(runs_folder, len(todo) * RUN_DISK_BYTES, what="--results-dir: folder")
+        except OSError as error:
+            raise UsageError(f"{error} ({len(todo)} runs to run)") from None
         backend.prepare(todo, console)
         folder = Path(results_dir) / "scratch" / "submitit" / suite["name"]
         results = []
@@ -439,9 +497,13 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
             return res
         res.ran = len(results)
         res.ok = sum(1 for _, s in results if s.get("status") == "ok")
-        res.failed = res.ran - res.ok
+        res.not_written = [(spec.key, s.get("reason")) for spec, s in results if s.get("status") == "not written"]
+        res.failed = res.ran - res.ok - len(res.not_written)
     console.print(f"done: {res.ok} ok, {res.failed} failed, {res.skipped} skipped, "
-                  f"{len(res.not_implemented)} method(s) not implemented")
+                  f"{len(res.not_implemented)} method(s) not implemented"
+                  + (f", {len(res.not_written)} finished but not written" if res.not_written else ""))
+    for key, reason in res.not_written:
+        console.print(f"[red]{key}: {reason}", highlight=False)
     if report:
         from bench.report import build as report_mod
 
@@ -505,7 +567,7 @@ def main(args: argparse.Namespace, backend: Backend | None = None, console=None,
         return 2
     if res.interrupted:
         return 130
-    return 1 if res.failed else 0
+    return 1 if res.failed or res.not_written else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

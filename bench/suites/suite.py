@@ -8,7 +8,9 @@ Record states (``classify_record``):
 state         meaning                                                     the sweep
 ============  ==========================================================  ===================================
 ``ok``        status ok, config hash matches                              skips it
-``failed``    status failed, config hash matches                          skips it; reruns with --retry-failed
+``failed``    status failed, config hash matches                          keeps it if it would fail again, else
+                                                                          reruns it (``failed_verdict``);
+                                                                          --retry-failed reruns every one
 ``stale``     a finished record of a *different* resolved config          moves it aside (``*.superseded-<h>``), reruns
 ``schema``    a record of another schema version                          reports it, moves it aside, reruns
 ``corrupt``   unparsable / partial / not a record                         reruns (overwrites it)
@@ -125,8 +127,14 @@ def parse_seeds(spec: str | int | None, default: Iterable[int] = (0, 1, 2)) -> l
             seeds = list(range(int(s)))
     except ValueError:
         raise UsageError(f"bad --seeds {spec!r}: use a count (3), a list (0,1,2), a range (0-4) or one seed (7,)")
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise UsageError(f"bad --seeds {spec!r}: need distinct non-negative seeds")
+    if not seeds:
+        raise UsageError(f"bad --seeds {spec!r}: that is no seed at all; use a count of at least 1 (3), a list "
+                         f"(0,1,2), an increasing range (0-4) or one seed (7,)")
+    if min(seeds) < 0:
+        raise UsageError(f"bad --seeds {spec!r}: seeds are non-negative")
+    if len(set(seeds)) != len(seeds):
+        raise UsageError(f"bad --seeds {spec!r}: seed(s) {sorted({x for x in seeds if seeds.count(x) > 1})} "
+                         f"listed twice")
     return seeds
 
 
@@ -169,6 +177,47 @@ def classify_record(path: str | os.PathLike, cfg_hash: str | None, schema: int |
     if cfg_hash is not None and record_hash(rec) != cfg_hash:
         return "stale", rec
     return rec["status"], rec
+
+
+FAILURE_CAUSES = {
+    "inputs": "its data, demo set or a dependency's weights were missing or damaged (ArtifactError)",
+    "process": "its process or the executor was lost (killed, out of memory, cluster)",
+    "disk": "its results folder was full or not writable (checked again before it reruns)",
+    "run": "the run itself raised (a non-finite loss, a bug): the same config, data and code fail the same way",
+}
+
+
+def failure_cause(rec: dict) -> str:
+    """The failed record's cause (``FAILURE_CAUSES``); records written before causes were kept are read from
+    their reason."""
+    failure = rec.get("failure") if isinstance(rec.get("failure"), dict) else {}
+    if failure.get("cause") in FAILURE_CAUSES:
+        return failure["cause"]
+    reason = str(failure.get("reason") or "")
+    if reason.startswith("ArtifactError"):
+        return "inputs"
+    return "process" if reason.startswith("executor:") else "run"
+
+
+def failed_verdict(rec: dict, code: str) -> tuple[bool, str]:
+    """``(rerun, why)`` for a failed record of the planned config, on a sweep without --retry-failed: rerun when
+    the cause is gone or outside the run (its inputs are checked and rebuilt before it runs again; a lost process;
+    code changed since); keep it when the same config, data and code would fail again, saying where it failed."""
+    failure = rec.get("failure") if isinstance(rec.get("failure"), dict) else {}
+    reason = (str(failure.get("reason") or "no reason recorded").strip().splitlines() or ["?"])[0][:160]
+    cause = failure_cause(rec)
+    if cause == "inputs":
+        return True, f"it failed on its inputs ({reason}), which are checked and rebuilt before it runs again"
+    if cause == "process":
+        return True, f"its process was lost ({reason}), not a fault of the run"
+    if cause == "disk":
+        return True, f"its disk was full or not writable ({reason}); there is room now"
+    then = (rec.get("runner") or {}).get("code")
+    if then and code != "unknown" and then != code:
+        return True, f"the code changed since it failed ({then[:12]} -> {code[:12]}; it failed with {reason})"
+    where = " ".join(str(x) for x in (failure.get("phase"), "step" if failure.get("step") is not None else None,
+                                       failure.get("step")) if x is not None)
+    return False, f"failed{' at ' + where if where else ''}: {reason}"
 
 
 def supersede(path: Path, rec: dict | None) -> Path:

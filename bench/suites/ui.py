@@ -50,7 +50,8 @@ class SweepUI:
             scores = ", ".join(f"{k} {v:.1f}" for k, v in s.get("scores", {}).items()) or (
                 (s.get("reason") or "").splitlines()[0][:60] if s.get("reason") else "")
             wt = s.get("wall_time_s")
-            table.add_row(spec.key, f"[{style}]{s.get('status')}", scores, f"{wt:.0f}" if wt else "")
+            resumed = f" (resumed at step {s['resumed_from_step']})" if s.get("resumed_from_step") else ""
+            table.add_row(spec.key, f"[{style}]{s.get('status')}{resumed}", scores, f"{wt:.0f}" if wt else "")
         parts = [self.progress] if self.enabled else []
         if self.running:
             now = time.monotonic()
@@ -76,8 +77,10 @@ class SweepUI:
             scores = ", ".join(f"{k} {v:.1f}" for k, v in summary.get("scores", {}).items())
             reason = (summary.get("reason") or "").strip().splitlines()
             wt = summary.get("wall_time_s")
+            resumed = f", resumed at step {summary['resumed_from_step']}" if summary.get("resumed_from_step") else ""
             self.console.print(f"[{len(self.finished)}/{self.total}] {spec.key} {summary.get('status')} "
-                               f"{scores or (reason[0] if reason else '')} ({wt or 0:.0f} s)", highlight=False)
+                               f"{scores or (reason[0] if reason else '')} ({wt or 0:.0f} s{resumed})",
+                               highlight=False)
         self.refresh()
 
     def refresh(self) -> None:
