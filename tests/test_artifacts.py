@@ -129,6 +129,24 @@ def test_publish_removes_the_old_manifest_first(tmp_path, monkeypatch):
     assert artifacts.state(manifest, [target]) == "incomplete"
 
 
+def test_a_rebuild_of_the_same_contents_leaves_the_committed_manifest_byte_identical(tmp_path):
+    """Build timing is make perf's business: a rebuild that only took another time must not show in the work tree."""
+    manifest, target = tmp_path / "m.json", tmp_path / "set"
+    built = {"name": "set", "sha256": "ab" * 32, "timing_s": 12.5, "generation_steps_per_s": 9000.0}
+    for timing in (12.5, 31.0):
+        with artifacts.scratch_dir(target) as scratch:
+            (scratch / "d").mkdir()
+            artifacts.publish(manifest, dict(built, timing_s=timing, generation_steps_per_s=90000 / timing),
+                              {scratch / "d": target})
+        if timing == 12.5:
+            committed = manifest.read_bytes()
+    assert manifest.read_bytes() == committed
+    with artifacts.scratch_dir(target) as scratch:  # other contents: the new timing is the truth
+        (scratch / "d").mkdir()
+        artifacts.publish(manifest, dict(built, sha256="cd" * 32, timing_s=31.0), {scratch / "d": target})
+    assert json.loads(manifest.read_text())["timing_s"] == 31.0
+
+
 # ------------------------------------------------------------------------------------------------- maze datasets
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):

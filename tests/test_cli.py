@@ -29,6 +29,27 @@ def test_bad_names_exit_2_listing_valid(capsys, tmp_path):
     assert "invalid dataset size" in capsys.readouterr().err
 
 
+def test_ctrl_c_in_train_is_one_line_and_exit_130(tmp_path, monkeypatch, capsys):
+    from bench.experiments import maze2d
+    from bench.tasks.maze2d import datasets
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(datasets, "ensure", lambda *a, **k: None)
+    monkeypatch.setattr(maze2d, "run", interrupted)
+    assert main(["train", "--algo", "gcbc", "--maze", "umaze", "--profile", "smoke", "--out",
+                 str(tmp_path / "r.json")]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("interrupted:") and "run the same command again" in err[0], err
+
+
+def test_a_negative_train_seed_is_refused_like_the_sweeps(capsys):
+    assert main(["train", "--algo", "gcbc", "--maze", "umaze", "--profile", "smoke", "--seed", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "seed=-1" in err[0], err
+
+
 def test_no_adroit_notice_on_every_command():
     """gymnasium-robotics prints a notice about AdroitHand rewards on import; no task uses those envs."""
     import subprocess

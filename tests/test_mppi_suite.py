@@ -1,5 +1,7 @@
 """MPPI with GT dynamics as a suite method: resolved like any method, run by the maze experiment without training."""
+import io
 import json
+from pathlib import Path
 
 import pytest
 
@@ -84,6 +86,46 @@ def test_the_runner_plans_the_qrl_dependency_first(tmp_path):
     moved = dict(dependent.cfg, inputs={"qrl": "elsewhere.json"})
     assert maze2d.config_hash(moved) == dependent.config_hash
     assert maze2d.config_hash(dict(dependent.cfg, needs={"qrl": "0" * 64})) != dependent.config_hash
+
+
+def test_a_finished_qrl_without_its_weights_is_rerun_before_the_planner_that_needs_them(tmp_path):
+    """Weights are git-ignored: on a fresh clone the QRL record is there and its weights are not; the sweep reruns
+    that QRL (record moved aside) instead of failing MPPI with QRL value on its inputs."""
+    from rich.console import Console
+
+    from bench.core.records import SCHEMA_VERSION, write_record
+    from bench.suites import runner
+    from bench.suites import suite as suites
+
+    suite = suites.load_suite("qrl_maze2d")
+    backend = runner.Backend.of_module("bench.experiments.maze2d")
+    plan = runner.build_plan(suite, "smoke", [0], suites.select_methods(suite, "mppi_qrl"), ["umaze"], [],
+                             str(tmp_path), backend)
+    qrl, dependent = plan.specs
+    path = Path(qrl.record_path)
+    path.parent.mkdir(parents=True)
+    weights = path.with_name("smoke-seed0.weights.pt")
+    weights.write_bytes(b"kept weights")
+    rec = {"schema": SCHEMA_VERSION, "status": "ok", "metrics": {}, "runner": {"config_hash": qrl.config_hash},
+           "weights": {"file": weights.name, "sha256": suites.sha256_file(weights)}}
+    write_record(path, rec)
+
+    def planned(present: bool) -> list[str]:
+        res = runner.SweepResult(skipped=1)
+        todo = [dependent]
+        runner.rerun_for_weights(plan.specs, todo, SCHEMA_VERSION, res, Console(file=io.StringIO()))
+        assert res.skipped == (1 if present else 0) and res.weights_rerun == ([] if present else [qrl.key])
+        return [s.algo for s in todo]
+
+    assert planned(present=True) == ["mppi_qrl"] and path.exists()
+    weights.write_bytes(b"kept weightz")  # damaged
+    assert planned(present=False) == ["qrl", "mppi_qrl"] and not path.exists()
+    assert [p.name for p in path.parent.glob("*.superseded-*")] == [f"{path.name}.superseded-{qrl.config_hash[:10]}"]
+    write_record(path, rec)
+    weights.unlink()  # a fresh clone
+    assert planned(present=False) == ["qrl", "mppi_qrl"]
+    write_record(path, {k: v for k, v in rec.items() if k != "weights"})  # a record from before kept weights
+    assert planned(present=False) == ["qrl", "mppi_qrl"]
 
 
 @pytest.mark.slow

@@ -201,6 +201,26 @@ def test_plots_are_written_and_embedded(populated):
         assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
 
 
+def test_curve_bands_are_the_sample_std_and_the_legend_hides_no_panel(populated):
+    from bench.report import plots
+
+    assert plots.seed_band([1.0, 2.0, 4.0]) == pytest.approx(np.std([1.0, 2.0, 4.0], ddof=1))
+    assert plots.seed_band([3.0]) == 0.0
+    results, _ = populated
+    suite = suites.load_suite(SUITE)
+    records = [suites.read_record(p) for p in (results / "runs" / SUITE).rglob("quick-seed*.json")]
+    records = [r for r in records if r]
+    fig = plots.curves_figure(suite, records, "umaze")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    (legend,) = fig.legends
+    box = legend.get_window_extent(renderer)
+    for ax in fig.axes:
+        assert not box.overlaps(ax.get_window_extent(renderer)), "the legend covers a panel"
+    assert any(t.get_text() == plots.CURVES_CAPTION for t in fig.texts)
+    plots._plt().close(fig)
+
+
 def test_header_problems_failures_and_deviations(populated):
     results, out = populated
     md = out["markdown"].read_text()

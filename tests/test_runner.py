@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,7 @@ def fake_job(cfg: dict, record_path: str) -> dict:
         raise ArtifactError(f"dataset of {cfg['maze']} does not match its manifest; rebuild it with: make data")
     t0 = time.time()
     status, failure, metrics = "ok", None, {}
+    resumed = 50 if (marker / f"resumed-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists() else 0
     if (marker / f"nan-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists():
         status, failure = "failed", {"step": 7, "reason": "loss_bc is nan"}
     else:
@@ -90,7 +92,7 @@ def fake_job(cfg: dict, record_path: str) -> dict:
            "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "metrics": metrics, "curve": curve, "failure": failure,
            "versions": {"torch": torch.__version__}, "device": "cpu", "threads": torch.get_num_threads(),
            "config_hash": "bench.experiments.maze2d's own", "cfg_threads": cfg["threads"],
-           "wall_time_s": time.time() - t0 + 1.0}
+           "wall_time_s": time.time() - t0 + 1.0, "resumed_from_step": resumed}
     core_records.write_record(record_path, rec)  # looked up at call time: tests patch the write
     return rec
 
@@ -159,9 +161,28 @@ def test_parse_seeds():
     assert suites.parse_seeds("4,") == [4]
     assert suites.parse_seeds("2-4") == [2, 3, 4]
     assert suites.parse_seeds(None) == [0, 1, 2]
-    for bad in ("x", "1,1", "0"):
-        with pytest.raises(suites.UsageError):
+    for bad, says in (("x", "use a count"), ("1,1", "listed twice"), ("0", "no seed at all"),
+                      ("3-1", "no seed at all"), ("-1", "use a count")):
+        with pytest.raises(suites.UsageError, match=says):
             suites.parse_seeds(bad)
+
+
+@pytest.mark.parametrize("flag", ["--jobs", "--threads"])
+def test_jobs_or_threads_below_one_are_refused_not_coerced(tmp_path, flag):
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", flag, "0")
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c) == 2
+    err = c.file.getvalue()
+    assert f"{flag} 0" in err and "at least 1" in err, err
+    assert not (tmp_path / "calls.log").exists()
+
+
+def test_a_run_that_resumed_says_so(tmp_path):
+    (tmp_path / "resumed-gcbc-umaze-0").touch()
+    c = quiet()
+    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1",
+                                  "--executor", "serial"), backend=FAKE, console=c) == 0
+    assert "resumed at step 50" in c.file.getvalue()
 
 
 @pytest.mark.parametrize("flag,value,needle", [
@@ -573,3 +594,22 @@ def test_real_sweep_local_pool_two_methods_and_report(tmp_path, umaze_name, data
     assert all(r["status"] == "ok" for r in recs.values())
     md = (tmp_path / "results" / f"{SUITE}.md").read_text()
     assert "(2 seeds" in md and "### QRL (`qrl`)" in md
+
+
+def test_the_sweep_eta_is_the_mean_pace_so_far_and_does_not_expire(monkeypatch):
+    from bench.suites import ui
+
+    assert ui.eta_text(0, 0, 6) == "after the first run"
+    assert ui.eta_text(600, 2, 6) == "0:20:00" and ui.eta_text(5000, 1, 2) == "1:23:20"
+    assert ui.eta_text(10, 3, 3) == "0:00:00"
+    clock = [1000.0]
+    monkeypatch.setattr(ui.time, "monotonic", lambda: clock[0])
+    console = Console(file=io.StringIO(), width=200, force_terminal=True)
+    spec = types.SimpleNamespace(key="gcbc/umaze/seed0")
+    with ui.SweepUI(4, console=console) as sweep_ui:
+        sweep_ui.started(spec)
+        clock[0] += 840  # a 14-minute run, then a long quiet spell: rich's own estimate would say -:--:-- again
+        sweep_ui.done(spec, {"status": "ok", "scores": {"single_goal": 50.0}, "wall_time_s": 840})
+        clock[0] += 300
+        sweep_ui.refresh()
+    assert "ETA 0:42:00" in console.file.getvalue()

@@ -42,7 +42,8 @@ from bench.core.records import (RUN_DISK_BYTES, RecordNotWritten, canonical, che
 from bench.suites import executors as ex
 from bench.suites.suite import (CLI, UsageError, available_suites, check_profile, classify_record, current_schema,
                                 deviations_section, failed_verdict, load_suite, method_protocols, parse_seeds,
-                                record_hash, record_path, select_mazes, select_methods, supersede)
+                                record_hash, record_path, select_mazes, select_methods, supersede,
+                                kept_weights_problem)
 from bench.suites.ui import SweepUI
 
 DEFAULT_JOB = "bench.experiments.maze2d:run"
@@ -310,6 +311,29 @@ def unmet_needs(spec: RunSpec, schema: int) -> list[str]:
     return out
 
 
+def rerun_for_weights(specs: list[RunSpec], todo: list[RunSpec], schema: int, res: "SweepResult", console) -> None:
+    """Add to ``todo`` every finished dependency of a run in ``todo`` whose kept weights are gone or damaged
+    (``kept_weights_problem``), its record moved aside: the run that needs it would otherwise fail on its inputs."""
+    by_path = {s.record_path: s for s in specs}
+    queued = {s.record_path for s in todo}
+    for spec in list(todo):
+        for dep_path, cfg_hash in spec.needs.values():
+            if dep_path in queued or dep_path not in by_path:
+                continue
+            state, rec = classify_record(dep_path, cfg_hash, schema)
+            problem = kept_weights_problem(dep_path, rec) if state == "ok" else None
+            if problem is None:
+                continue
+            dep = by_path[dep_path]
+            moved = supersede(Path(dep_path), rec)
+            console.print(f"[yellow]{dep.key}: rerunning, {spec.key} needs its weights and {problem}; "
+                          f"its record moved to {moved.name}", highlight=False)
+            todo.insert(0, dep)
+            queued.add(dep_path)
+            res.skipped -= 1
+            res.weights_rerun.append(dep.key)
+
+
 # -------------------------------------------------------------------------------------------------------- sweep
 @dataclasses.dataclass
 class SweepResult:
@@ -326,6 +350,7 @@ class SweepResult:
     retried_failed: list = dataclasses.field(default_factory=list)  # failed, but the cause is gone: rerun
     not_written: list = dataclasses.field(default_factory=list)  # finished, record kept outside results/
     blocked: list = dataclasses.field(default_factory=list)  # not run: a dependency is not there
+    weights_rerun: list = dataclasses.field(default_factory=list)  # finished, rerun: a dependent needs its weights
 
 
 def run_specs(specs: list[RunSpec], executor: ex.Executor, ui: SweepUI | None = None,
@@ -450,6 +475,7 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
         elif state == "failed":  # --retry-failed
             supersede(path, rec)
         todo.append(spec)
+    rerun_for_weights(plan.specs, todo, schema, res, console)
     if res.kept_failed:
         console.print(f"[red]{len(res.kept_failed)} failed run(s) kept, as the same config, data and code would "
                       f"fail again (rerun them anyway with --retry-failed):")

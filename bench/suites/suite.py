@@ -16,6 +16,10 @@ state         meaning                                                     the sw
 ``corrupt``   unparsable / partial / not a record                         reruns (overwrites it)
 ``missing``   no record                                                   runs it
 ============  ==========================================================  ===================================
+
+A finished run that another planned run ``"needs"`` must also have its kept weights (``kept_weights_problem``):
+weights are git-ignored, so a fresh clone has the dependency's record but not its weights, and the sweep reruns
+the dependency first (its record moved aside) rather than fail the run that needs it.
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ from pathlib import Path
 from typing import Iterable
 
 from bench.core.config import PROFILES  # noqa: F401  (the one list of profile names; re-exported for callers)
+from bench.core.artifacts import sha256_file
 from bench.core.records import SCHEMA_VERSION, config_hash, read_record
 
 SUITES_DIR = Path(__file__).resolve().parent
@@ -218,6 +223,20 @@ def failed_verdict(rec: dict, code: str) -> tuple[bool, str]:
     where = " ".join(str(x) for x in (failure.get("phase"), "step" if failure.get("step") is not None else None,
                                        failure.get("step")) if x is not None)
     return False, f"failed{' at ' + where if where else ''}: {reason}"
+
+
+def kept_weights_problem(path: str | os.PathLike, rec: dict) -> str | None:
+    """Why the finished run at ``path`` cannot hand its weights to a run that needs them, or None when its kept
+    weights file is there and matches the record's checksum."""
+    kept = rec.get("weights")
+    if not isinstance(kept, dict) or not kept.get("file"):
+        return "its record predates kept weights"
+    weights = Path(path).with_name(kept["file"])
+    if not weights.is_file():
+        return f"its weights file {weights.name} is not here (weights are git-ignored; a fresh clone has none)"
+    if sha256_file(weights) != kept.get("sha256"):
+        return f"its weights file {weights.name} does not match the record's sha256"
+    return None
 
 
 def supersede(path: Path, rec: dict | None) -> Path:

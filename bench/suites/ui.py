@@ -2,6 +2,19 @@
 from __future__ import annotations
 
 import time
+
+
+def eta_text(elapsed_s: float, finished: int, total: int) -> str:
+    """The sweep's time left at its mean pace so far (runs take minutes, finish in bursts with parallel jobs, and
+    rich's 30 s speed window would forget every one of them)."""
+    if finished >= total:
+        return "0:00:00"
+    if finished == 0:
+        return "after the first run"
+    left = round(elapsed_s / finished * (total - finished))
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+
+
 class SweepUI:
     """rich: an overall bar with ETA, a live table of finished runs and the runs in flight (elapsed time each)."""
 
@@ -20,13 +33,13 @@ class SweepUI:
         if not self.enabled:
             return self
         from rich.live import Live
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
-            TimeRemainingColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         self.progress = Progress(TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("elapsed"), TimeElapsedColumn(), TextColumn("ETA"),
-                                 TimeRemainingColumn(), console=self.console)
-        self.task = self.progress.add_task("runs", total=self.total)
+                                 TextColumn("elapsed"), TimeElapsedColumn(), TextColumn("ETA {task.fields[eta]}"),
+                                 console=self.console)
+        self.started_at = time.monotonic()
+        self.task = self.progress.add_task("runs", total=self.total, eta=eta_text(0, 0, self.total))
         self._live = Live(self._render(), console=self.console, refresh_per_second=2, transient=False)
         self._live.__enter__()
         return self
@@ -72,7 +85,8 @@ class SweepUI:
         self.running.pop(spec.key, None)
         self.finished.append((spec, summary))
         if self.enabled:
-            self.progress.advance(self.task)
+            self.progress.update(self.task, advance=1, eta=eta_text(time.monotonic() - self.started_at,
+                                                                  len(self.finished), self.total))
         if not self.enabled or not self.console.is_terminal:  # a log file: one line per finished run
             scores = ", ".join(f"{k} {v:.1f}" for k, v in summary.get("scores", {}).items())
             reason = (summary.get("reason") or "").strip().splitlines()
