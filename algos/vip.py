@@ -24,7 +24,13 @@ use the sign above; the printed sign collapses the embedding (``tests/test_vip.p
 exists only for that check.
 
 Augmentation: one random resized crop (area scale 0.2–1, aspect 3/4–4/3, resized back to the frame size) per sample,
-the same crop on all of the sample's frames (the authors' ``doaug="rctraj"``).
+the same crop on all of the sample's frames (the authors' ``doaug="rctraj"``). The authors then resize every training
+sample to 256 and centre-crop 224 (``VIPBuffer.preprocess``), i.e. keep the central 224/256 = 0.875 of the crop's
+width and height; ``repr.center_crop = 0.875`` does that at any frame size (``paper``), composed into the crop's one
+resample; absent (= 1, no centre crop) in ``quick`` / ``smoke``. On 64-px frames it is a fixed 8/7 zoom: a border of
+4 px on each side of every crop is dropped, the crop's area range becomes 0.15–0.77 of the frame, and no training
+sample shows the whole frame. The authors centre-crop at inference too (``VIP.forward`` on any frame that is not
+already 3×224×224); :func:`center_crop` is that step for the frames a policy or reward embeds.
 
 **Policies** (VIP-RWR / VIP-BC / R3M-RWR / R3M-BC / Scratch-BC). π(x) with x = [φ(o), proprioception], an MLP
 (256, 256) with BatchNorm on its input and a tanh output, fitted by reward-weighted regression:
@@ -40,19 +46,24 @@ with the goal embedding φ(g) the mean of the task's goal images' embeddings. τ
 Profiles: ``paper`` keeps the published embedding width, optimiser and step counts; ``quick`` shrinks widths and
 step counts for one seed of the whole VIP suite in ~30–40 min on one CPU thread; ``smoke`` runs in seconds. Knobs:
 ``repr.*`` (pre-training: steps, ``indomain_steps``, batch, lr, ``embed_dim``, γ, negatives, L1/L2 weights, crop
-scale) and ``policy.*`` (steps, widths, lr, batch, τ, ``tau_with_failures``). Measurements: docs/methods/vip.md.
+scale, ``center_crop``) and ``policy.*`` (steps, widths, lr, batch, τ, ``tau_with_failures``). Measurements:
+docs/methods/vip.md.
 
 Deviations:
 
 | value | paper value | why |
 |---|---|---|
-| encoder: Nature-DQN-style conv net on 64-px renders (all profiles) | ResNet50 on 224-px frames | 2-core CPU budget. |
+| encoder: Nature-DQN-style conv net on 64-px renders, input x/255 − 0.5 (all profiles) | ResNet50 + a 2048→1024 linear layer on 224-px frames, ImageNet mean/std normalisation (facebookresearch/vip ``vip/models/model_vip.py``) | 2-core CPU budget. |
 | pre-training corpus: our own simulated Fetch videos (all profiles) | Ego4D | 2-core CPU budget; the suite's tasks are simulated Fetch scenes. |
 | ``repr.steps = 4,000`` (quick) / ``200`` (smoke), corpus VIP (R3M alike) | 2,000,000 | CPU budget (docs/methods/vip.md). |
 | ``repr.indomain_steps = 2,000`` (quick; paper and smoke: = ``repr.steps``), In-Domain VIP | = ``repr.steps`` | CPU budget: 4 tasks per seed, 20–30 videos each. |
 | ``repr.embed_dim = 128`` (quick) / ``32`` (smoke) | 1024 | CPU budget. |
 | ``policy.steps = 5,000`` (quick) / ``100`` (smoke) | 20,000 | CPU budget. |
-| "log E" as logsumexp − log N (all profiles) | authors' ``log(1e-8 + mean(exp(·)))`` | No 1e-8 term: the two agree to ~1e-8 relative. |
+| "log E" as logsumexp − log N (all profiles) | authors' ``log(1e-8 + mean(exp(·)))`` (``vip/trainer.py``) | No 1e-8 term: the two agree to ~1e-8 relative. |
+| no centre crop after the random crop (quick, smoke: ``repr.center_crop`` absent = 1) | Resize(256) + CenterCrop(224) of every training sample after the 224-px crop (``vip/utils/data_loaders.py`` ``VIPBuffer.preprocess``) = ``repr.center_crop = 0.875`` (paper) | Keeps the committed quick records' configs and behaviour; a drop of 4 px per side on 64-px frames. |
+| ``repr.center_crop`` (paper) not yet passed to ``VIPLoss`` by ``bench/experiments/vip.py`` ``pretrain`` | applied | That file builds the loss from a fixed argument list (outside this module); until it passes ``center_crop``, paper runs train without it. |
+| frames embedded for the policies and rewards enter φ whole (all profiles) | resized 256 and centre-cropped 224 when not already 3×224×224 (``vip/models/model_vip.py`` ``VIP.forward``; ``vip/examples/encoder_example.py``) | ``bench/experiments/vip.py`` embeds them (outside this module); once it passes ``repr.center_crop``, it should apply :func:`center_crop` to them too. |
+| crop and centre crop in one bilinear resample at sub-pixel positions; w, h clamped to the frame (all profiles) | torchvision ``RandomResizedCrop``: integer boxes, 10 tries then a centre-crop fallback, then bilinear Resize(256) and an integer CenterCrop(224) (``vip/utils/data_loaders.py``) | The same region law up to the clamp (which only bites at area > 3/4 with aspect ≠ 1) and rounding; one interpolation instead of two. |
 """
 from __future__ import annotations
 
@@ -72,7 +83,8 @@ _POLICY = {"hidden": [256, 256], "lr": 1e-3, "batch_size": 32, "tau": 0.1, "tau_
 
 PROFILES = {
     "paper": {
-        "repr": {**_REPR, "steps": 2_000_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 1024, "log_every": 1000},
+        "repr": {**_REPR, "steps": 2_000_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 1024, "log_every": 1000,
+                 "center_crop": 224 / 256},  # paper only: quick / smoke keep their configs (and records) unchanged
         "policy": {**_POLICY, "steps": 20_000},
     },
     "quick": {
@@ -113,15 +125,27 @@ class ConvEncoder(nn.Module):
         return self.fc(self.conv(x)).reshape(*lead, self.embed_dim)
 
 
+def _resample(frames: torch.Tensor, w, h, cx, cy) -> torch.Tensor:
+    """Bilinear resample of the region (width ``w``, height ``h`` as fractions of the frame, centre ``cx, cy`` in
+    [-1, 1] coordinates; tensors ``[B]``) of each sample's frames ``[B, K, C, H, W]`` back to H×W (float)."""
+    B, K, C, H, W = frames.shape
+    theta = torch.zeros(B, 2, 3, device=frames.device)
+    theta[:, 0, 0], theta[:, 0, 2], theta[:, 1, 1], theta[:, 1, 2] = w, cx, h, cy
+    grid = F.affine_grid(theta, (B, K * C, H, W), align_corners=False)
+    out = F.grid_sample(frames.reshape(B, K * C, H, W).float(), grid, mode="bilinear", align_corners=False)
+    return out.reshape(B, K, C, H, W)
+
+
 def random_resized_crop(frames: torch.Tensor, scale=(0.2, 1.0), ratio=(3 / 4, 4 / 3),
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+                        generator: torch.Generator | None = None, center: float = 1.0) -> torch.Tensor:
     """One random resized crop per sample, shared by all its frames: ``[B, K, C, H, W]`` → same shape (float).
 
     Area fraction ~ U(scale), aspect ratio log-uniform in ``ratio``, position uniform; bilinear resize back to H×W.
+    ``center < 1`` then keeps the central ``center`` of the crop's width and height (the authors' Resize(256) +
+    CenterCrop(224) after their 224-px crop is ``center = 224/256``), composed into the same single resample.
     """
-    B, K, C, H, W = frames.shape
-    device = frames.device
-    u = torch.rand(B, 4, generator=generator, device="cpu").to(device)
+    B = frames.shape[0]
+    u = torch.rand(B, 4, generator=generator, device="cpu").to(frames.device)
     area = scale[0] + (scale[1] - scale[0]) * u[:, 0]
     log_r = math.log(ratio[0]) + (math.log(ratio[1]) - math.log(ratio[0])) * u[:, 1]
     aspect = torch.exp(log_r)
@@ -129,11 +153,14 @@ def random_resized_crop(frames: torch.Tensor, scale=(0.2, 1.0), ratio=(3 / 4, 4 
     h = torch.sqrt(area / aspect).clamp(max=1.0)
     cx = (1 - w) * (2 * u[:, 2] - 1)  # crop centre in [-1, 1] coordinates, crop inside the frame
     cy = (1 - h) * (2 * u[:, 3] - 1)
-    theta = torch.zeros(B, 2, 3, device=device)
-    theta[:, 0, 0], theta[:, 0, 2], theta[:, 1, 1], theta[:, 1, 2] = w, cx, h, cy
-    grid = F.affine_grid(theta, (B, K * C, H, W), align_corners=False)
-    out = F.grid_sample(frames.reshape(B, K * C, H, W).float(), grid, mode="bilinear", align_corners=False)
-    return out.reshape(B, K, C, H, W)
+    return _resample(frames, w * center, h * center, cx, cy)
+
+
+def center_crop(frames: torch.Tensor, center: float) -> torch.Tensor:
+    """The central ``center`` of every frame's width and height, resized back: ``[..., C, H, W]`` → same (float)."""
+    flat = frames.reshape(-1, 1, *frames.shape[-3:])
+    full = torch.full((flat.shape[0],), float(center), device=frames.device)
+    return _resample(flat, full, full, torch.zeros_like(full), torch.zeros_like(full)).reshape(frames.shape)
 
 
 # ------------------------------------------------------------------------------------------------- sampling
@@ -200,24 +227,27 @@ def vip_objective(e0, eg, es, es_next, reward, gamma: float, num_negatives: int,
 
 class VIPLoss(LossModule):
     """VIP representation loss (module docstring). Reads ``frames`` ``[B, 4, 3, H, W]`` = (o_0, g, o_t, o_{t+1})
-    and optionally ``reward`` ``[B]`` (default −1). Writes ``loss_vip`` (initial + main + negatives), ``loss_l1``,
+    and optionally ``reward`` ``[B]`` (default −1); ``center_crop`` (``repr.center_crop``) as
+    :func:`random_resized_crop`'s ``center``. Writes ``loss_vip`` (initial + main + negatives), ``loss_l1``,
     ``loss_l2`` (weighted penalties) and metrics ``vip_initial``, ``vip_main``, ``vip_negatives``, ``d_goal``."""
 
     def __init__(self, encoder: nn.Module, gamma: float = 0.98, num_negatives: int = 3, l1_weight: float = 1e-3,
                  l2_weight: float = 1e-3, crop_scale=(0.2, 1.0), augment: bool = True, sign: float = 1.0,
-                 generator: torch.Generator | None = None):
+                 generator: torch.Generator | None = None, center_crop: float = 1.0):
         super().__init__()
         self.encoder = encoder
         self.gamma, self.num_negatives = gamma, num_negatives
         self.l1_weight, self.l2_weight = l1_weight, l2_weight
         self.crop_scale, self.augment, self.sign = tuple(crop_scale), augment, sign
-        self.generator = generator
+        self.generator, self.center_crop = generator, float(center_crop)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         frames = tensordict.get("frames")
         B = frames.shape[0]
         if self.augment:
-            frames = random_resized_crop(frames, self.crop_scale, generator=self.generator)
+            frames = random_resized_crop(frames, self.crop_scale, generator=self.generator, center=self.center_crop)
+        elif self.center_crop < 1.0:  # the authors' preprocess runs with or without augmentation
+            frames = center_crop(frames, self.center_crop)
         emb = self.encoder(frames)  # [B, 4, D]
         reward = tensordict.get("reward", None)
         reward = -torch.ones(B, device=emb.device) if reward is None else reward.reshape(B).float()

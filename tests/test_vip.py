@@ -7,13 +7,15 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from scipy.stats import spearmanr
 from tensordict import TensorDict
 from torch import nn
 
-from algos.r3m import R3MLoss, r3m_indices, tcn_objective
-from algos.vip import (PROFILES, ConvEncoder, RWRLoss, VIPLoss, VIPRewardTransform, embedding_reward, make_policy,
-                       random_resized_crop, rwr_weights, sample_vip_batch, vip_indices, vip_objective)
+from algos import r3m as r3m_mod
+from algos.r3m import R3MLoss, language_indices, r3m_indices, sample_r3m_batch, tcn_objective
+from algos.vip import (PROFILES, ConvEncoder, RWRLoss, VIPLoss, VIPRewardTransform, center_crop, embedding_reward,
+                       make_policy, random_resized_crop, rwr_weights, sample_vip_batch, vip_indices, vip_objective)
 
 torch.set_num_threads(1)
 
@@ -128,6 +130,70 @@ def test_random_crop_is_shared_across_a_samples_frames():
     assert torch.allclose(full, frames.float(), atol=1e-3)
 
 
+def _ramp(size: int, batch: int = 1, k: int = 1, wy: float = 1000.0) -> torch.Tensor:
+    """Frames ``[batch, k, 3, size, size]`` whose value is x + wy·y (bilinear resampling of it is exact)."""
+    y, x = torch.meshgrid(torch.arange(size, dtype=torch.float32), torch.arange(size, dtype=torch.float32),
+                          indexing="ij")
+    return (x + wy * y).expand(batch, k, 3, size, size).clone()
+
+
+def test_center_crop_is_the_authors_resize_256_then_center_crop_224():
+    # the authors' VIPBuffer.preprocess after their 224-px crop: bilinear Resize(256), then CenterCrop(224) = rows and
+    # columns 16..239 of the 256-px image. On a linear ramp both resamplings are exact, so the two must agree.
+    frames = _ramp(224)
+    up = F.interpolate(frames[:, 0], size=(256, 256), mode="bilinear", align_corners=False)
+    authors = up[..., 16:240, 16:240]
+    ours = random_resized_crop(frames, (1.0, 1.0), ratio=(1.0, 1.0), center=224 / 256)[:, 0]
+    assert torch.allclose(ours, authors, atol=0.05), (ours - authors).abs().max()
+    assert torch.allclose(center_crop(frames, 224 / 256)[:, 0], authors, atol=0.05)
+    # on 64-px frames: the central 0.875, centred: column j shows x = 31.5 + 0.875·(j − 31.5)
+    small = center_crop(_ramp(64, wy=0.0), 0.875)[0, 0, 0]
+    assert small.shape == (64, 64)
+    assert torch.allclose(small, 31.5 + 0.875 * (torch.arange(64.0) - 31.5), atol=1e-3)  # every row
+    assert small[0, 0].item() == pytest.approx(3.9375, abs=1e-3)  # the crop starts 4 px in from the border
+    single = _ramp(64)[0, 0]  # one frame [3, H, W], as a policy embeds it
+    assert torch.allclose(center_crop(single, 0.875), center_crop(_ramp(64), 0.875)[0, 0])
+
+
+def test_random_crop_center_shrinks_each_crop_about_its_own_centre():
+    frames = _ramp(64, batch=8, k=2)
+    full = random_resized_crop(frames, (0.2, 1.0), generator=torch.Generator().manual_seed(3))
+    shrunk = random_resized_crop(frames, (0.2, 1.0), generator=torch.Generator().manual_seed(3), center=0.875)
+    assert shrunk.shape == frames.shape and torch.equal(shrunk[:, 0], shrunk[:, 1])  # still one crop per sample
+    mid = full.mean(dim=(-2, -1), keepdim=True)  # the crop's centre value (the ramp is linear)
+    assert torch.allclose(shrunk, mid + 0.875 * (full - mid), atol=0.5)
+    assert not torch.allclose(shrunk, full, atol=1.0)
+
+
+class RecordingEncoder(nn.Module):
+    """Test encoder: remembers its input frames; embeds every frame as zeros."""
+
+    def __init__(self):
+        super().__init__()
+        self.embed_dim, self.seen = 2, None
+        self.dummy = nn.Parameter(torch.zeros(()))
+
+    def forward(self, frames):
+        self.seen = frames.detach().clone()
+        return torch.zeros(*frames.shape[:-3], 2) + 0.0 * self.dummy
+
+
+def test_vip_loss_applies_the_center_crop_with_and_without_augmentation():
+    frames = _ramp(16, batch=4, k=4)
+    td = TensorDict({"frames": frames}, batch_size=[4])
+    enc = RecordingEncoder()
+    VIPLoss(enc, augment=False, center_crop=0.875)(td)
+    assert torch.allclose(enc.seen, center_crop(frames, 0.875))  # the authors' preprocess runs without aug too
+    VIPLoss(enc, center_crop=0.875, generator=torch.Generator().manual_seed(7))(td)
+    expected = random_resized_crop(frames, (0.2, 1.0), generator=torch.Generator().manual_seed(7), center=0.875)
+    assert torch.allclose(enc.seen, expected)
+    VIPLoss(enc, augment=False)(td)  # default: no centre crop
+    assert torch.equal(enc.seen, frames)
+    # paper does the authors' crop; quick / smoke keep their configs (the committed records' hashes)
+    assert PROFILES["paper"]["repr"]["center_crop"] == pytest.approx(224 / 256)
+    assert "center_crop" not in PROFILES["quick"]["repr"] and "center_crop" not in PROFILES["smoke"]["repr"]
+
+
 def _chains(n: int, T: int, gen: torch.Generator, size: int = 64, square: int = 10) -> torch.Tensor:
     """n synthetic videos ``[n, T, 3, size, size]``: a bright square moving in a straight line between two random
     points over a dark random background (the goal is the last frame)."""
@@ -197,6 +263,66 @@ def test_r3m_tcn_by_hand_and_sampling():
     assert out["loss_tcn"].item() == pytest.approx((l1 + l2) / 2, rel=1e-6)
     assert out["loss_l1"].item() == pytest.approx(1e-5 * 4 / 3, rel=1e-5)
     assert out["aligned"].item() == 1.0
+
+
+def test_r3m_authors_frame_law_allows_t2_equal_t1():
+    # the authors' R3MBuffer._sample, 0-based: t1 ~ U{1..T-2}, t0 ~ U{0..t1-1}, t2 ~ U{t1..T-1}. T = 4:
+    # t1 = 1 (p 1/2): t0 = 0, t2 in {1, 2, 3}; t1 = 2 (p 1/2): t0 in {0, 1}, t2 in {2, 3}
+    exact = {(0, 1, 1): 1 / 6, (0, 1, 2): 1 / 6, (0, 1, 3): 1 / 6,
+             (0, 2, 2): 1 / 8, (0, 2, 3): 1 / 8, (1, 2, 2): 1 / 8, (1, 2, 3): 1 / 8}
+    n = 40_000
+    _, t0, t1, t2 = r3m_indices(torch.tensor([4]), n, torch.Generator().manual_seed(0), frame_law="authors")
+    triples, counts = torch.unique(torch.stack([t0, t1, t2], 1), dim=0, return_counts=True)
+    seen = {tuple(t.tolist()): c.item() / n for t, c in zip(triples, counts)}
+    assert set(seen) == set(exact)
+    for triple, p in exact.items():  # 5 binomial standard errors
+        assert seen[triple] == pytest.approx(p, abs=5 * math.sqrt(p * (1 - p) / n)), triple
+    lengths = torch.tensor([3, 7, 50])
+    video, t0, t1, t2 = r3m_indices(lengths, 5000, torch.Generator().manual_seed(1), frame_law="authors")
+    assert (t0 >= 0).all() and (t0 < t1).all() and (t1 <= t2).all() and (t2 < lengths[video]).all()
+    assert (t1 == t2).any() and (t2 == lengths[video] - 1).any()
+    with pytest.raises(ValueError, match="frame law"):
+        r3m_indices(lengths, 2, frame_law="uniform")
+
+
+def test_r3m_five_frame_batch_draws_the_authors_start_and_end():
+    lengths = torch.tensor([10, 50])
+    video = torch.tensor([0] * 4000)
+    start, end = language_indices(lengths, video, torch.Generator().manual_seed(0))
+    # T = 10, α = 0.2: start ~ randint(1, 2 + 2) − 1 = {0, 1, 2}; end ~ randint(8 − 1, 10) − 1 = {6, 7, 8}
+    assert set(start.tolist()) == {0, 1, 2} and set(end.tolist()) == {6, 7, 8}
+    videos = torch.arange(2 * 50).reshape(2, 50, 1, 1, 1).expand(2, 50, 3, 2, 2).to(torch.uint8)  # pixel = index
+    batch = sample_r3m_batch(videos, lengths, 500, torch.Generator().manual_seed(1), frame_law="authors",
+                             penalty_frames=5)
+    assert batch["frames"].shape == (500, 5, 3, 2, 2)
+    idx = batch["frames"][:, :, 0, 0, 0].long() % 50
+    T = torch.where(batch["frames"][:, 0, 0, 0, 0] >= 50, 50, 10)
+    assert (idx[:, 0] <= (0.2 * T).floor()).all() and (idx[:, 1] >= (0.8 * T).floor() - 2).all()
+    assert (idx[:, 1] <= T - 2).all() and (idx[:, 2] < idx[:, 3]).all() and (idx[:, 3] <= idx[:, 4]).all()
+    assert sample_r3m_batch(videos, lengths, 8, torch.Generator().manual_seed(1))["frames"].shape[1] == 3
+
+
+def test_r3m_penalties_cover_all_five_frames_and_tcn_the_last_three():
+    e0, e1, e2 = torch.tensor([[0.0, 0.0]]), torch.tensor([[1.0, 0.0]]), torch.tensor([[3.0, 0.0]])
+    start, end = torch.tensor([[3.0, 4.0]]), torch.tensor([[0.0, 20.0]])
+    three = R3MLoss(PixelLookup(), augment=False)(TensorDict({"frames": frames_with(torch.stack(
+        [e0, e1, e2], dim=1))}, batch_size=[1]))
+    five = R3MLoss(PixelLookup(), augment=False)(TensorDict({"frames": frames_with(torch.stack(
+        [start, end, e0, e1, e2], dim=1))}, batch_size=[1]))
+    assert five["loss_tcn"].item() == pytest.approx(three["loss_tcn"].item(), rel=1e-6)
+    assert five["aligned"].item() == 1.0
+    # L1 norms 7, 20, 0, 1, 3; L2 norms 5, 20, 0, 1, 3 (means over the five embeddings, as the authors' `alles`)
+    assert five["loss_l1"].item() == pytest.approx(1e-5 * 31 / 5, rel=1e-5)
+    assert five["loss_l2"].item() == pytest.approx(1e-5 * 29 / 5, rel=1e-5)
+    assert three["loss_l2"].item() == pytest.approx(1e-5 * 4 / 3, rel=1e-5)
+
+
+def test_r3m_paper_profile_is_the_authors_and_quick_is_unchanged():
+    paper = r3m_mod.PROFILES["paper"]["repr"]
+    assert paper["embed_dim"] == 2048  # ResNet-50's pooled features (models_r3m.py: convnet.fc = Identity)
+    assert paper["frame_law"] == "authors" and paper["penalty_frames"] == 5
+    for profile in ("quick", "smoke"):  # their configs (and the committed records' hashes) stay as they were
+        assert not {"frame_law", "penalty_frames"} & set(r3m_mod.PROFILES[profile]["repr"])
 
 
 # ------------------------------------------------------------------------------------------------- RWR / BC
