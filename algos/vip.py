@@ -61,8 +61,6 @@ Deviations:
 | ``policy.steps = 5,000`` (quick) / ``100`` (smoke) | 20,000 | CPU budget. |
 | "log E" as logsumexp − log N (all profiles) | authors' ``log(1e-8 + mean(exp(·)))`` (``vip/trainer.py``) | No 1e-8 term: the two agree to ~1e-8 relative. |
 | no centre crop after the random crop (quick, smoke: ``repr.center_crop`` absent = 1) | Resize(256) + CenterCrop(224) of every training sample after the 224-px crop (``vip/utils/data_loaders.py`` ``VIPBuffer.preprocess``) = ``repr.center_crop = 0.875`` (paper) | Keeps the committed quick records' configs and behaviour; a drop of 4 px per side on 64-px frames. |
-| ``repr.center_crop`` (paper) not yet passed to ``VIPLoss`` by ``bench/experiments/vip.py`` ``pretrain`` | applied | That file builds the loss from a fixed argument list (outside this module); until it passes ``center_crop``, paper runs train without it. |
-| frames embedded for the policies and rewards enter φ whole (all profiles) | resized 256 and centre-cropped 224 when not already 3×224×224 (``vip/models/model_vip.py`` ``VIP.forward``; ``vip/examples/encoder_example.py``) | ``bench/experiments/vip.py`` embeds them (outside this module); once it passes ``repr.center_crop``, it should apply :func:`center_crop` to them too. |
 | crop and centre crop in one bilinear resample at sub-pixel positions; w, h clamped to the frame (all profiles) | torchvision ``RandomResizedCrop``: integer boxes, 10 tries then a centre-crop fallback, then bilinear Resize(256) and an integer CenterCrop(224) (``vip/utils/data_loaders.py``) | The same region law up to the clamp (which only bites at area > 3/4 with aspect ≠ 1) and rounding; one interpolation instead of two. |
 """
 from __future__ import annotations

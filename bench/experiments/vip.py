@@ -32,7 +32,7 @@ Record (results/runs/vip_offline_rl/<method>/<task>/<profile>-seed<k>.json)::
 As a runner suite (bench/suites/vip_offline_rl.json, ``"backend": "bench.experiments.vip:BACKEND"``): ``python -m bench
 sweep --suite vip_offline_rl --profile quick --seeds 0,`` resolves every (method, task, seed) with :func:`resolve`,
 builds the missing data sets once in the parent (:func:`prepare`), runs :func:`run` per job and writes
-``results/vip_offline_rl.md``; resuming, config hashes and failed records are the runner's (bench/runner.py).
+``results/vip_offline_rl.md``; resuming, config hashes and failed records are the runner's (bench/suites/runner.py).
 
 CLI (one run): ``python -m bench.experiments.vip --method vip_rwr --task reach --profile quick --seed 0 --set
 repr.steps=3000 --out results/runs/...json``.
@@ -50,8 +50,8 @@ The report quotes this section; the seed's numbers stand beside ours for orienta
 - **Observations**: 64-px RGB renders (goal marker hidden) + 10-d proprioception; actions [dx, dy, dz, gripper]
   (0.05 m per unit per step); episodes of 50 steps (Fetch's horizon, dt 0.04 s); success = Fetch's ``is_success``
   (within 5 cm of the goal) at the last step.
-- **Representations**: a small Nature-DQN conv encoder (embedding 1024 / 128 / 32 in paper / quick / smoke) instead
-  of ResNet-50 on 224-px frames, pre-trained on a local action-free Fetch corpus (all four tasks: the scripted
+- **Representations**: a small Nature-DQN conv encoder (embedding 1024 / 128 / 32 in paper / quick / smoke; R3M's
+  paper width is 2048, ResNet-50's features) instead of ResNet-50 on 224-px frames, pre-trained on a local action-free Fetch corpus (all four tasks: the scripted
   expert on other goals, on decoy goals with more noise, and random exploration; 60 videos per task in quick, 500
   in paper; episode seeds disjoint from the demos) instead of Ego4D's human videos. Pre-training steps are cut in
   quick (algos/vip.py, algos/r3m.py: Deviations).
@@ -69,6 +69,7 @@ import argparse
 import contextlib
 import copy
 import fcntl
+import functools
 import hashlib
 import json
 import math
@@ -234,11 +235,13 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
         common = {"num_negatives": int(r["num_negatives"]), "l1_weight": float(r["l1_weight"]),
                   "l2_weight": float(r["l2_weight"]), "crop_scale": r["crop_scale"], "generator": generator}
         if r["kind"] == "vip":
-            loss = vip_mod.VIPLoss(encoder, gamma=float(r["gamma"]), **common)
+            loss = vip_mod.VIPLoss(encoder, gamma=float(r["gamma"]), center_crop=float(r.get("center_crop", 1.0)),
+                                   **common)
             sample = vip_mod.sample_vip_batch
-        else:
+        else:  # keys absent from a profile keep its earlier behaviour (and its records' config hash)
             loss = r3m_mod.R3MLoss(encoder, **common)
-            sample = r3m_mod.sample_r3m_batch
+            sample = functools.partial(r3m_mod.sample_r3m_batch, frame_law=r.get("frame_law", "distinct"),
+                                       penalty_frames=int(r.get("penalty_frames", 3)))
         agent = Agent(loss_module=loss, optimizers=[torch.optim.Adam(encoder.parameters(), lr=float(r["lr"]))])
         steps, B = int(r["steps"]), int(r["batch_size"])
         checkpoint = loop.Checkpoint(path.with_name(f".{path.stem}.checkpoint.pt"), max(steps // 10, 1), key,
@@ -254,6 +257,18 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
                                            "key": key, "sources": sources, "seed": cfg["seed"]})
         checkpoint.remove()
         return encoder, {"cached": False, "path": str(path), "train_s": train_s, "sources": sources}, curve
+
+
+class CenterCropped(nn.Module):
+    """A pre-trained encoder that sees the central ``center`` of every frame, as the authors embed frames
+    (``repr.center_crop``; ``vip/models/model_vip.py`` ``VIP.forward``)."""
+
+    def __init__(self, encoder: nn.Module, center: float):
+        super().__init__()
+        self.encoder, self.center, self.embed_dim = encoder, center, encoder.embed_dim
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.encoder(vip_mod.center_crop(frames.float(), self.center))
 
 
 @torch.no_grad()
@@ -364,6 +379,8 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
         if cfg["repr"]["kind"] != "none":
             phase = "repr"
             encoder, repr_info, repr_curve = pretrain(cfg, quiet)
+            if float(cfg["repr"].get("center_crop", 1.0)) < 1.0:  # the authors centre-crop what they embed too
+                encoder = CenterCropped(encoder, float(cfg["repr"]["center_crop"]))
             record["data"].update(repr_info.pop("sources"))
             record["curve"] += repr_curve
         phase = "policy"
