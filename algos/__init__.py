@@ -16,6 +16,8 @@ ALGORITHMS: dict[str, str] = {
     "msg_her": "algos.msg:HER_PROFILES",
     "mppi": "algos.mppi:PROFILES",
     "mppi_qrl": "algos.mppi:QRL_PROFILES",
+    "diffuser": "algos.diffuser:OPEN_LOOP_PROFILES",
+    "diffuser_controller": "algos.diffuser:PROFILES",
 }
 
 

@@ -728,3 +728,22 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
                               out_keys=["action"])
     return Agent(loss_module=loss, optimizers=[optimizer], policy=policy, on_step=loss.ema_step)
 
+
+def make_sampler(cfg: dict, agent: Agent, data: TensorDictBase, maze, device) -> WindowSampler:
+    """The maze experiment's hook for methods that do not learn from goal-conditioned transitions: fits the
+    normaliser's limits to the data set (they travel in the loss module's state, so kept weights carry them) and
+    returns windows of the run's horizon within the authors' segments (``sampler.windows``: ``segments`` =
+    ``"eval_goal"`` cuts where the ball leaves the maze's evaluation goal, ``"episode"`` keeps the data set's own
+    episodes)."""
+    loss = agent.loss_module
+    loss.normalizer.fit(data["action"], data["observation"])
+    w = cfg["sampler"]["windows"]
+    if w["segments"] == "eval_goal":
+        goal = maze.cell_to_xy(maze.eval_goal_cell).tolist()
+        segment = authors_segments(data["observation"], data["next", "observation"], goal, float(w["segment_radius"]))
+    elif w["segments"] == "episode":
+        segment = data["episode"]
+    else:
+        raise ValueError(f"sampler.windows.segments: unknown {w['segments']!r}; valid: eval_goal, episode")
+    generator = torch.Generator(device=device).manual_seed(int(cfg["seed"]))
+    return WindowSampler(data, loss.horizon, int(cfg["train"]["batch_size"]), loss.normalizer, segment, generator)

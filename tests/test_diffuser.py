@@ -443,3 +443,25 @@ def test_guided_profile_needs_a_guide_and_uses_it():
     assert calls and min(calls) >= cfg["planner"]["guide_t_stopgrad"]
     with pytest.raises(ValueError, match="controller"):
         D.make_agent(smoke_cfg(controller="pid"), 4, 4, 2, "cpu")
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The maze experiment: a Diffuser run is a suite method like any other
+# ----------------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("algo,controller", [("diffuser", "open_loop"), ("diffuser_controller", "tracking")])
+def test_a_diffuser_run_trains_on_windows_keeps_its_weights_and_eval_reproduces_it(umaze_name, tmp_path, algo,
+                                                                                 controller):
+    from bench.experiments import maze2d
+
+    cfg = maze2d.resolve(algo, "umaze", "smoke", 0, ["train.steps=10", "eval.episodes=2", "train.eval_every=0"])
+    assert cfg["planner"]["controller"] == controller
+    record = maze2d.run(cfg, tmp_path / "run.json", quiet=True)
+    assert record["status"] == "ok" and record["train_steps_done"] == 10, record["failure"]
+    assert any("loss_diffusion" in row for row in record["curve"])
+    agent, _ = maze2d.load_agent(tmp_path / "run.json")
+    assert bool(agent.loss_module.normalizer.fitted)  # the data set's limits travel with the kept weights
+    again = maze2d.evaluate_all(agent.policy, cfg, maze2d.get_maze("umaze"), 2,
+                                maze2d.datasets.read_manifest(umaze_name, cfg["dataset"]["root"])
+                                ["reference_scores"]["local"], cfg["device"])
+    assert {p: m["episode_returns"] for p, m in again.items()} == \
+        {p: m["episode_returns"] for p, m in record["metrics"].items()}

@@ -49,9 +49,12 @@ def test_migrated_record_matches_todays_config_and_is_kept_by_a_sweep(key, tmp_p
     # the migration reproduces the committed migrated record (checked against the resolvers when it was written)
     suite, algo, maze, name = key.split("/")
     committed = json.loads((REPO / "results" / "runs" / suite / algo / maze / f"{name}.json").read_text())
-    assert new["config"] == committed["config"] and new["config_hash"] == committed["config_hash"]
-    assert new["config_hash"] == new["runner"]["config_hash"] == config_hash(new["config"])
     cfg = runner_config(old)
+    if old["algo"] in FIDELITY_PASS and committed["config_hash"] == config_hash(cfg):
+        assert committed["config_hash"] != new["config_hash"]  # rerun by the fidelity pass: today's run replaced it
+    else:
+        assert new["config"] == committed["config"] and new["config_hash"] == committed["config_hash"]
+    assert new["config_hash"] == new["runner"]["config_hash"] == config_hash(new["config"])
     if old["algo"] not in FIDELITY_PASS:  # and it is today's config: the renames map onto today's keys exactly
         assert new["config"] == canonical(cfg)
         assert new["config_hash"] == config_hash(cfg)

@@ -171,8 +171,11 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
     agent = module.make_agent(cfg, obs_dim, obs_dim, act_dim, device)
     train = cfg["train"]
-    sampler = GoalConditionedSampler(data, resolve_goal_specs(cfg, maze), train["batch_size"], seed=cfg["seed"],
-                                     success_radius=cfg["sampler"]["success_radius"], device=device)
+    if hasattr(module, "make_sampler"):  # a method that learns from something else than goal-conditioned transitions
+        sampler = module.make_sampler(cfg, agent, data, maze, device)
+    else:
+        sampler = GoalConditionedSampler(data, resolve_goal_specs(cfg, maze), train["batch_size"], seed=cfg["seed"],
+                                         success_radius=cfg["sampler"]["success_radius"], device=device)
     del data
 
     checkpoint = loop.Checkpoint(work_dir / "checkpoint.pt", int(train.get("checkpoint_every", 0)), cfg_hash,
