@@ -18,6 +18,7 @@ ALGORITHMS: dict[str, str] = {
     "mppi_qrl": "algos.mppi:QRL_PROFILES",
     "diffuser": "algos.diffuser:OPEN_LOOP_PROFILES",
     "diffuser_controller": "algos.diffuser:PROFILES",
+    "diffuser_qrl": "algos.diffuser:GUIDED_PROFILES",
 }
 
 

@@ -54,7 +54,7 @@ every 10 steps and reset to the weights until step 2000; plans come from the EMA
 Profiles: ``PROFILES`` acts with the tracking controller (the authors' maze2d script; the seed's "Diffuser with
 Handcoded Controller"), ``OPEN_LOOP_PROFILES`` with the plan's actions (the seed's "Diffuser", an inference: the QRL
 paper gives no details), ``GUIDED_PROFILES`` open-loop with a guide (``planner.guide = "qrl"``: the seed's "Diffuser
-with QRL Value Guidance"; the experiment sets the callable, see :class:`DiffuserPolicy`). Per-maze values
+with QRL Value Guidance"; the experiment's ``attach`` hook sets :class:`QRLGuide` from the QRL run it needs). Per-maze values
 (``model.horizon``, ``loss.diffusion_steps``) are dicts keyed by maze name (no other module of the suite has
 per-maze values); an int applies to every maze.
 
@@ -72,6 +72,7 @@ Deviations
 | action clipped to [−1, 1] by the policy | unclipped (the env clips) | The policy contract (docs/interfaces.md); the executed action is the same. |
 | ``OPEN_LOOP_PROFILES``: the plan's ``a_t`` at step ``t``, 0 after the plan | the authors' maze2d script uses the controller | The seed's "Diffuser" row (low scores) reads as the plan's own actions; the QRL paper does not say. |
 | ``GUIDED_PROFILES``: ``guide_scale = 0.1``, ``guide_steps = 2``, ``guide_t_stopgrad = 2``, scaled by ``σ_t^2`` | no guided maze2d config exists | The authors' locomotion values (``config/locomotion.py``, branch ``main``), their only guided config. |
+| ``GUIDED_PROFILES``: ``J = −mean_h max_c d_c(f_c(s_h), f_c(g))`` of the kept QRL run of the same maze, seed and profile (:class:`QRLGuide`; suite ``needs``) | not given (the QRL paper: "QRL value as guidance") | MPPI with QRL value's cost on the plan's own states (``algos/mppi.py``), a mean so the scale does not depend on ``H``. |
 | quick: ``model.dim = 8`` (channels 8 → 32 → 64) | 32 (32 → 128 → 256) | 2-core CPU budget: an update at ``dim = 16``, batch 32 took 0.44 / 0.79 / 1.10 s on umaze / medium / large, at ``dim = 8``, batch 16 0.09 / 0.13 / 0.17 s (loaded machine, docs/methods/diffuser.md). |
 | quick: ``train.steps = 5,000``, ``train.batch_size = 16`` | 2,000,000 / 64 | CPU budget: ~8–15 min per run on one thread of a loaded 2-core CPU. |
 | quick: ``optim.ema_every = 1``, ``optim.ema_start = 500`` | 10 / 2,000 | The EMA's half-life at decay 0.995 is ~140 updates: every 10 steps it would average over ~1,400 steps, a third of a 5k-step run. |
@@ -682,7 +683,9 @@ def _variant(profiles: dict, **planner) -> dict:
 
 
 OPEN_LOOP_PROFILES = _variant(PROFILES, controller="open_loop")
-GUIDED_PROFILES = _variant(PROFILES, controller="open_loop", guide="qrl")
+# the runner fills ``needs.qrl`` (that run's config hash) and ``inputs.qrl`` (its record) from the suite's "needs"
+GUIDED_PROFILES = {name: {**p, "needs": {"qrl": None}, "inputs": {"qrl": None}}
+                   for name, p in _variant(PROFILES, controller="open_loop", guide="qrl").items()}
 
 CONFIG_RANGES = {"model.dim": (1, None), "model.kernel_size": (1, None), "model.n_groups": (1, None),
                  "optim.lr": (0.0, None), "optim.ema_decay": (0.0, 1.0), "optim.ema_every": (1, None),
@@ -747,3 +750,34 @@ def make_sampler(cfg: dict, agent: Agent, data: TensorDictBase, maze, device) ->
         raise ValueError(f"sampler.windows.segments: unknown {w['segments']!r}; valid: eval_goal, episode")
     generator = torch.Generator(device=device).manual_seed(int(cfg["seed"]))
     return WindowSampler(data, loss.horizon, int(cfg["train"]["batch_size"]), loss.normalizer, segment, generator)
+
+
+class QRLGuide:
+    """``J(x, t) = −(1/H) Σ_h max_c d_c(f_c(s_h), f_c(g))`` on a plan's unnormalised states ``s_h``, ``g`` = its last
+    (goal) state: a trained QRL's value of every planned state, averaged over the plan, maximised by guided sampling
+    (``planner.guide = "qrl"``). The QRL paper does not give its guide; this is MPPI with QRL value's cost
+    (``algos.mppi.QRLValue``: the max over critics, the horizon sum) on the plan's own states, as a mean so that
+    ``planner.guide_scale`` does not depend on the horizon."""
+
+    def __init__(self, qrl_loss_module, normalizer: LimitsNormalizer):
+        self.critics = list(qrl_loss_module.critics)
+        for critic in self.critics:
+            critic.requires_grad_(False)  # the guide differentiates w.r.t. the plan only
+        self.normalizer = normalizer
+
+    def __call__(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        states = self.normalizer.unnormalize(x, "all")[..., self.normalizer.act_dim:]
+        b, h, o = states.shape
+        distances = []
+        for critic in self.critics:
+            planned = critic.projector(critic.encoder(states.reshape(b * h, o)))
+            goal = critic.projector(critic.encoder(states[:, -1])).repeat_interleave(h, dim=0)
+            distances.append(critic.iqe(planned, goal).reshape(b, h))
+        return -torch.stack(distances, -1).amax(-1).mean(-1)
+
+
+def attach(agent: Agent, cfg: dict, needed: dict) -> None:
+    """The maze experiment's hook for what a run takes from the runs it needs (``needed``: ``{algo: agent}``):
+    the guided variant's QRL value guide (``planner.guide = "qrl"``)."""
+    if cfg["planner"].get("guide") == "qrl":
+        agent.policy.module.guide = QRLGuide(needed["qrl"].loss_module, agent.loss_module.normalizer)

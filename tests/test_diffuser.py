@@ -207,6 +207,7 @@ def test_plans_of_a_batch_equal_plans_drawn_one_at_a_time():
     """One generator per episode: an episode's plan does not depend on the batch it is drawn in (GroupNorm is per
     sample; batched and single convolutions differ by ~1e-5 in float32). With one shared generator it would depend
     on the batch (the batch's noise is one stream)."""
+    torch.manual_seed(0)  # the network's weights: the same in every test order
     H, A, O, B = 16, 2, 4, 4
     L = small_loss(H, A, O, T=16)
     with torch.no_grad():  # non-trivial weights for the EMA network too
@@ -465,3 +466,44 @@ def test_a_diffuser_run_trains_on_windows_keeps_its_weights_and_eval_reproduces_
                                 ["reference_scores"]["local"], cfg["device"])
     assert {p: m["episode_returns"] for p, m in again.items()} == \
         {p: m["episode_returns"] for p, m in record["metrics"].items()}
+
+
+@pytest.fixture(scope="module")
+def smoke_qrl_run(umaze_name, tmp_path_factory):
+    from bench.experiments import maze2d
+
+    path = tmp_path_factory.mktemp("qrl") / "qrl.json"
+    assert maze2d.run(maze2d.resolve("qrl", "umaze", "smoke", 0, ["train.steps=30", "eval.episodes=2"]), path,
+                      quiet=True)["status"] == "ok"
+    return path
+
+
+def test_the_qrl_guide_is_mppi_qrls_cost_on_the_plans_own_states(smoke_qrl_run):
+    from algos import mppi
+    from bench.experiments import maze2d
+
+    qrl, _ = maze2d.load_agent(smoke_qrl_run)
+    normalizer = D.LimitsNormalizer(2, 4).fit(torch.rand(50, 2) * 2 - 1, torch.randn(50, 4) * 2)
+    guide = D.QRLGuide(qrl.loss_module, normalizer)
+    x = torch.rand(3, 8, 6, generator=torch.Generator().manual_seed(0)) * 1.8 - 0.9
+    states = normalizer.unnormalize(x)[..., 2:]
+    value = mppi.QRLValue(qrl.loss_module)
+    with torch.no_grad():
+        latents = torch.stack([c.encoder(states) for c in value.critics], dim=-2)[:, None]  # [B, 1, H, C, Z]
+        expected = -value.cost(latents, states[:, -1])[:, 0] / states.shape[1]
+    assert torch.allclose(guide(x, torch.zeros(3, dtype=torch.long)), expected, atol=1e-5)
+    xg = x.clone().requires_grad_(True)
+    guide(xg, None).sum().backward()
+    assert xg.grad[:, :, 2:].abs().sum() > 0 and xg.grad[:, :, :2].abs().sum() == 0  # states move, actions do not
+
+
+def test_a_guided_diffuser_run_plans_with_its_qrl_and_eval_reattaches_it(smoke_qrl_run, tmp_path):
+    from bench.experiments import maze2d
+
+    cfg = maze2d.resolve("diffuser_qrl", "umaze", "smoke", 0, [f"inputs.qrl={smoke_qrl_run}", "train.steps=10",
+                                                                "eval.episodes=2", "train.eval_every=0"])
+    record = maze2d.run(cfg, tmp_path / "run.json", quiet=True)
+    assert record["status"] == "ok", record["failure"]
+    agent, _ = maze2d.load_agent(tmp_path / "run.json")
+    assert isinstance(agent.policy.module.guide, D.QRLGuide)
+    assert maze2d.rescore(tmp_path / "run.json") == record["metrics"]  # bench eval: the same episodes, guided again

@@ -133,7 +133,7 @@ def test_markdown_table_layout_values_and_seed_numbers(populated):
     assert rows["QRL"]["Multi-Goal **Average**"] == f"**{qa:.2f}** · seed 165.07"
     assert rows["MSG (#critic=64)"]["Single-Goal **Average**"].endswith("(1/3 mazes) · seed 105.80")
     # methods without modules keep their row with the seed's numbers
-    assert rows["Diffuser with QRL Value Guidance"]["Single-Goal large"] == "not implemented · seed 11.33 ± 1.48"
+    assert rows["Diffuser with QRL Value Guidance"]["Single-Goal large"] == "no runs · seed 11.33 ± 1.48"
     assert rows["Diffuser"]["Single-Goal large"] == "no runs · seed 7.98 ± 1.54"  # implemented, none here
     assert rows["MPPI with GT Dynamics"]["Multi-Goal large"] == "no runs · seed 8"  # implemented, none here
     assert rows["Contrastive RL"]["Single-Goal umaze"] == "failed (1 run) · seed 95.11 ± 46.23"
@@ -242,7 +242,9 @@ def test_header_problems_failures_and_deviations(populated):
     dev = md.split("## Deviations")[1]
     assert "### QRL (`qrl`)" in dev and "> - lambda lr 0.1 instead of 1e-2" in dev
     assert "### GCBC (`gcbc`)" in dev
-    assert "### Diffuser with QRL Value Guidance" not in dev  # not implemented: no module to quote
+    # a method without records is quoted from its module, saying so
+    diffuser = dev.split("### Diffuser (`diffuser`)")[1].split("###")[0]
+    assert "from the module's current source (not recorded with the runs)" in diffuser
     # the other profile gets its own report
     smoke = (results / f"{SUITE}-smoke.md").read_text()
     assert "**profile**: `smoke`" in smoke and "runs: 1 ok, 0 failed" in smoke

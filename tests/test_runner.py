@@ -147,7 +147,7 @@ def test_suite_matches_the_seed_table():
             assert set(m["settings"]) == set(seed[seed["method"] == name]["setting"]), name
     assert displays["MSG (#critic=64)"]["settings"] == ["single-goal"]
     assert {m["algo"] for m in suite["methods"]} == {"qrl", "crl", "msg", "msg_her", "mppi", "mppi_qrl",
-                                                   "diffuser", "diffuser_controller", "gcbc", None}
+                                                   "diffuser", "diffuser_qrl", "diffuser_controller", "gcbc"}
     assert suites.method_protocols(suite, displays["MSG (#critic=64)"]) == ["single_goal"]
     assert suites.method_protocols(suite, displays["QRL"]) == ["single_goal", "multi_goal"]
     # data files are the project's own copies

@@ -170,6 +170,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
         return run_planner(cfg, module, maze, record_path, name, manifest, started, quiet)
     obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
     agent = module.make_agent(cfg, obs_dim, obs_dim, act_dim, device)
+    attach_needed(agent, cfg, module)
     train = cfg["train"]
     if hasattr(module, "make_sampler"):  # a method that learns from something else than goal-conditioned transitions
         sampler = module.make_sampler(cfg, agent, data, maze, device)
@@ -351,7 +352,15 @@ def load_agent(record_path: str | Path, device: str | torch.device = "cpu"):
     module, _ = algos.get(record["config"]["algo"])
     agent = module.make_agent(record["config"], *state["dims"], torch.device(device))
     agent.loss_module.load_state_dict(state["loss_module"])
+    attach_needed(agent, record["config"], module)
     return agent, record
+
+
+def attach_needed(agent, cfg: dict, module) -> None:
+    """Hand a trained method what it takes from the runs it needs (``needs``: e.g. a QRL value guide), through its
+    module's ``attach(agent, cfg, {algo: agent})``; a method without the hook needs nothing at training time."""
+    if hasattr(module, "attach") and cfg.get("needs"):
+        module.attach(agent, cfg, {dep: needed_agent(cfg, dep) for dep in cfg["needs"]})
 
 
 def rescore(record_path: str | Path, protocols: list[str] | None = None, episodes: int | None = None,
