@@ -1,0 +1,89 @@
+"""Diffuser (algos/diffuser.py): one U-Net update per maze at the quick and paper sizes, with its FLOPs (counted by
+torch's FlopCounterMode: convolutions and matmuls, forward + backward) against the fp32 GEMM rate measured in the
+same run, and plans/s for a batch of episodes at each maze's horizon. One thread unless stated.
+
+``run(quick) -> list[dict]``; ``--full`` adds the paper profile's full DDPM chain for a batch of plans.
+"""
+from __future__ import annotations
+
+import time
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from algos import diffuser
+from bench.core import loop
+from bench.perf.common import gemm_peak_gflops, median_ms
+
+MAZES = ("umaze", "medium", "large")
+OBS_DIM, ACT_DIM = 4, 2
+PLAN_BATCH = 16  # episodes planned together
+
+
+def _cfg(profile: str, maze: str) -> dict:
+    return {**diffuser.PROFILES[profile], "maze": maze, "seed": 0}
+
+
+def _agent_and_batch(profile: str, maze: str):
+    cfg = _cfg(profile, maze)
+    agent = diffuser.make_agent(cfg, OBS_DIM, OBS_DIM, ACT_DIM, "cpu")
+    loss = agent.loss_module
+    loss.normalizer.fit(torch.rand(100, ACT_DIM) * 2 - 1, torch.randn(100, OBS_DIM))
+    batch = int(cfg["train"]["batch_size"])
+    generator = torch.Generator().manual_seed(0)
+    windows = torch.rand(batch, loss.horizon, ACT_DIM + OBS_DIM, generator=generator) * 2 - 1
+    from tensordict import TensorDict
+
+    return agent, TensorDict({"trajectories": windows}, batch_size=[batch]), cfg
+
+
+def update_rows(quick: bool, peak: float) -> list[dict]:
+    rows = []
+    for profile in ("quick", "paper"):
+        for maze in MAZES:
+            agent, batch, cfg = _agent_and_batch(profile, maze)
+            with FlopCounterMode(display=False) as counter:
+                loop.update(agent, batch)
+            gflop = counter.get_total_flops() / 1e9
+            reps = 7 if profile == "quick" else 3
+            ms = median_ms(lambda: loop.update(agent, batch), reps=reps, warmup=1)
+            achieved = gflop / (ms * 1e-3)
+            rows.append({"name": f"Diffuser update, {profile} profile", "config":
+                         f"{maze}: H={agent.loss_module.horizon}, dim={cfg['model']['dim']}, "
+                         f"batch={cfg['train']['batch_size']}",
+                         "median_ms": ms, "rate": f"{1e3 / ms:,.1f} updates/s", "gflop_per_step": gflop,
+                         "achieved_gflops": achieved, "of_fp32_peak": f"{achieved / peak:.0%}"})
+    return rows
+
+
+def planning_rows(quick: bool) -> list[dict]:
+    rows = []
+    for profile in (("quick",) if quick else ("quick", "paper")):
+        for maze in MAZES:
+            agent, _, cfg = _agent_and_batch(profile, maze)
+            loss = agent.loss_module
+            steps = cfg["planner"]["sampling_steps"]
+            cond = {0: torch.zeros(PLAN_BATCH, OBS_DIM), loss.horizon - 1: torch.ones(PLAN_BATCH, OBS_DIM) * 0.5}
+
+            def plan():
+                return diffuser.sample_plans(loss, cond, loss.horizon, torch.Generator().manual_seed(0), steps)
+
+            ms = median_ms(plan, reps=3, warmup=1)
+            rows.append({"name": f"Diffuser plans, {profile} profile", "config":
+                         f"{maze}: H={loss.horizon}, {steps or loss.n_timesteps} "
+                         f"{'DDIM' if steps else 'DDPM'} steps, {PLAN_BATCH} episodes batched",
+                         "median_ms": ms, "rate": f"{PLAN_BATCH / ms * 1e3:,.2f} plans/s"})
+    return rows
+
+
+def run(quick: bool = False) -> list[dict]:
+    started = time.perf_counter()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        peak = gemm_peak_gflops(n=2048)
+        rows = [{"name": "GEMM 2048² fp32, 1 thread", "config": "peak reference", "achieved_gflops": peak}]
+        rows += update_rows(quick, peak) + planning_rows(quick)
+    finally:
+        torch.set_num_threads(threads)
+    return [{"group": "diffuser", "elapsed_s": time.perf_counter() - started, **row} for row in rows]
