@@ -415,6 +415,54 @@ def test_interrupt_halfway_then_resume_without_redoing_finished_runs(tmp_path):
     assert len(records_on_disk(tmp_path)) == 8 and redone | finished == set(records_on_disk(tmp_path))
 
 
+def test_workers_of_a_killed_sweep_stop_instead_of_finishing_their_runs(tmp_path):
+    """Only the sweep process is signalled (kill PID, not the process group): its pool workers notice they are
+    orphaned and exit, so no run goes on for no one and no late record lands over the next sweep's."""
+    code = ("import sys; sys.path.insert(0, %r)\n"
+            "import argparse\n"
+            "from bench.suites import runner\n"
+            "from tests.test_runner import FAKE\n"
+            "p = runner.add_arguments(argparse.ArgumentParser())\n"
+            "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
+    argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
+            "--no-report", "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "1", "--jobs", "2",
+            "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=20.0"]
+    proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=REPO, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and len(calls(tmp_path)) < 2:
+            time.sleep(0.1)
+        assert len(calls(tmp_path)) == 2, "the runs never started"
+        workers = [int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit() and _parent(int(p.name)) == proc.pid]
+        assert len(workers) >= 2, workers
+        os.kill(proc.pid, signal.SIGKILL)  # SIGTERM orphans them the same way
+        proc.wait(timeout=30)
+        deadline = time.time() + 3 * executors.ORPHAN_CHECK_S + 5
+        while time.time() < deadline and any(_state(w) not in ("Z", "X") for w in workers):
+            time.sleep(0.2)
+        alive = [w for w in workers if _state(w) not in ("Z", "X")]
+        assert not alive, f"workers {alive} outlived their sweep"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert records_on_disk(tmp_path) == {}  # the runs (20 s each) were cut off, not finished after the sweep died
+
+
+def _parent(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return "X"
+
+
 def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
     """Ctrl-C (SIGINT to the process group) in a real `sweep` process with the local pool; then resume."""
     code = (

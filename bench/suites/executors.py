@@ -21,6 +21,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -77,12 +78,25 @@ class Executor(abc.ABC):
 
 
 # --------------------------------------------------------------------------------------------------------- local
+ORPHAN_CHECK_S = 2.0
+
+
+def _exit_when_orphaned(parent: int) -> None:
+    """A worker whose sweep is gone (killed, SIGTERM) stops at once: left running, it would finish its run for no
+    one, hold a core, and write a record over the one the next sweep writes."""
+    while True:
+        time.sleep(ORPHAN_CHECK_S)
+        if os.getppid() != parent:
+            os._exit(1)
+
+
 def _init_local_worker(threads: int, sys_path: list[str]) -> None:
     os.environ.update(thread_env(threads))
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
     for p in reversed(sys_path):
         if p not in sys.path:
             sys.path.insert(0, p)
+    threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), daemon=True, name="orphan-check").start()
 
 
 def _join_all(procs, timeout: float) -> None:
