@@ -415,19 +415,25 @@ def test_interrupt_halfway_then_resume_without_redoing_finished_runs(tmp_path):
     assert len(records_on_disk(tmp_path)) == 8 and redone | finished == set(records_on_disk(tmp_path))
 
 
+# a real `sweep` process on the fake backend (argv: the sweep's arguments)
+FAKE_SWEEP_PROCESS = (
+    "import signal, sys; sys.path.insert(0, %r)\n"
+    # a terminal's Ctrl-C raises KeyboardInterrupt; under pytest-xdist the child inherits SIGINT ignored
+    "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+    "import argparse\n"
+    "from bench.suites import runner\n"
+    "from tests.test_runner import FAKE\n"
+    "p = runner.add_arguments(argparse.ArgumentParser())\n"
+    "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
+
+
 def test_workers_of_a_killed_sweep_stop_instead_of_finishing_their_runs(tmp_path):
     """Only the sweep process is signalled (kill PID, not the process group): its pool workers notice they are
     orphaned and exit, so no run goes on for no one and no late record lands over the next sweep's."""
-    code = ("import sys; sys.path.insert(0, %r)\n"
-            "import argparse\n"
-            "from bench.suites import runner\n"
-            "from tests.test_runner import FAKE\n"
-            "p = runner.add_arguments(argparse.ArgumentParser())\n"
-            "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
     argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
             "--no-report", "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "1", "--jobs", "2",
             "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=20.0"]
-    proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=REPO, start_new_session=True,
+    proc = subprocess.Popen([sys.executable, "-c", FAKE_SWEEP_PROCESS, *argv], cwd=REPO, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 60
@@ -465,20 +471,11 @@ def _state(pid: int) -> str:
 
 def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
     """Ctrl-C (SIGINT to the process group) in a real `sweep` process with the local pool; then resume."""
-    code = (
-        "import signal, sys; sys.path.insert(0, %r)\n"
-        # a terminal's Ctrl-C raises KeyboardInterrupt; under pytest-xdist the child inherits SIGINT ignored
-        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
-        "import argparse\n"
-        "from bench.suites import runner\n"
-        "from tests.test_runner import FAKE\n"
-        "p = runner.add_arguments(argparse.ArgumentParser())\n"
-        "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
     argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
             "--no-report", "--methods", "gcbc", "--mazes", "umaze,medium,large", "--seeds", "2", "--jobs", "2",
             "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=2.0"]  # a wide window: the signal must
     # land while runs are in flight even on a loaded machine (with 0.5 s the whole sweep once finished first)
-    proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=REPO, start_new_session=True,
+    proc = subprocess.Popen([sys.executable, "-c", FAKE_SWEEP_PROCESS, *argv], cwd=REPO, start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         deadline = time.time() + 60

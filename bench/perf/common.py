@@ -32,3 +32,18 @@ def gemm_peak_gflops(device="cpu", n: int = 4096, reps: int = 3, dtype=torch.flo
     b = torch.randn(n, n, device=device, dtype=dtype)
     ms = median_ms(lambda: a @ b, reps=reps, warmup=1, device=device)
     return 2 * n**3 / (ms * 1e-3) / 1e9
+
+
+def single_threaded(group: str, make_rows) -> list[dict]:
+    """``make_rows()`` on one torch thread (the threads restored after), each row tagged with ``group`` and the
+    group's elapsed time."""
+    started = time.perf_counter()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rows = [{"group": group, **row} for row in make_rows()]
+    finally:
+        torch.set_num_threads(threads)
+    for row in rows:
+        row.setdefault("elapsed_s", time.perf_counter() - started)
+    return rows

@@ -6,14 +6,12 @@ same run, and plans/s for a batch of episodes at each maze's horizon. One thread
 """
 from __future__ import annotations
 
-import time
-
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from algos import diffuser
 from bench.core import loop
-from bench.perf.common import gemm_peak_gflops, median_ms
+from bench.perf.common import gemm_peak_gflops, median_ms, single_threaded
 
 MAZES = ("umaze", "medium", "large")
 OBS_DIM, ACT_DIM = 4, 2
@@ -77,13 +75,9 @@ def planning_rows(quick: bool) -> list[dict]:
 
 
 def run(quick: bool = False) -> list[dict]:
-    started = time.perf_counter()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    def rows() -> list[dict]:
         peak = gemm_peak_gflops(n=2048)
-        rows = [{"name": "GEMM 2048² fp32, 1 thread", "config": "peak reference", "achieved_gflops": peak}]
-        rows += update_rows(quick, peak) + planning_rows(quick)
-    finally:
-        torch.set_num_threads(threads)
-    return [{"group": "diffuser", "elapsed_s": time.perf_counter() - started, **row} for row in rows]
+        return ([{"name": "GEMM 2048² fp32, 1 thread", "config": "peak reference", "achieved_gflops": peak}]
+                + update_rows(quick, peak) + planning_rows(quick))
+
+    return single_threaded("diffuser", rows)

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from algos.mppi import PROFILES, MPPIPlanner
-from bench.perf.common import median_ms
+from bench.perf.common import median_ms, single_threaded
 from bench.tasks.maze2d.envs import Task
 from bench.tasks.maze2d.mazes import MAZES, get_maze
 from bench.tasks.maze2d.simulator import PlannerPolicy, PointMazeSimulator, make_cost, run_planner_episodes
@@ -89,13 +89,4 @@ def planning_rows(quick: bool) -> list[dict]:
 
 
 def run(quick: bool = False) -> list[dict]:
-    started = time.perf_counter()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        rows = [{"group": "mppi", **row} for row in simulator_rows(quick) + planning_rows(quick)]
-    finally:
-        torch.set_num_threads(threads)
-    for row in rows:
-        row.setdefault("elapsed_s", time.perf_counter() - started)
-    return rows
+    return single_threaded("mppi", lambda: simulator_rows(quick) + planning_rows(quick))
