@@ -210,6 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
     except ImportError:
         pass
 
+    from bench.report import compare
+
+    comparison = sub.add_parser("compare", help="a suite's cells now against the same cells at a git revision")
+    compare.add_arguments(comparison)
+    comparison.set_defaults(func=compare.main)
+
     migrate = sub.add_parser("migrate", help="rewrite result records of older schemas to the current one, in place")
     migrate.add_argument("--results-dir", default="results", help="searched recursively for records (default results)")
     migrate.set_defaults(func=_cmd_migrate)
