@@ -9,6 +9,9 @@ from pathlib import Path
 
 def _cmd_build(args) -> int:
     from bench.core.config import check_profile
+
+    if args.layout:
+        return _build_navigation(args)
     from bench.tasks.maze2d import datasets
     from bench.tasks.maze2d.mazes import get_maze
 
@@ -27,6 +30,25 @@ def _cmd_build(args) -> int:
         print(f"{name}: {manifest['episodes']} episodes, {manifest['generation_steps_per_s']:.0f} steps/s, "
               f"local refs {manifest['reference_scores']['local']['min']:.1f} / "
               f"{manifest['reference_scores']['local']['max']:.1f}")
+    return 0
+
+
+def _build_navigation(args) -> int:
+    """``bench build --layout``: the Plan2Vec table's rendered street-grid data sets (bench.tasks.nav.data)."""
+    from bench.core.config import check_profile
+    from bench.tasks.nav import data as nav_data
+
+    if args.maze or args.size:
+        raise ValueError("--layout builds navigation data sets, --maze / --size maze data sets: give one or the other")
+    profile = check_profile(args.profile)
+    for layout in args.layout:
+        name = nav_data.data_name(layout, profile, args.seed)
+        if not args.force and nav_data.state(name, args.root) == "built":
+            print(f"{name}: already built (use --force to rebuild)")
+            continue
+        m = nav_data.build(layout, profile, args.seed, args.root)
+        print(f"{m['name']}: {m['nodes']} views, {m['walks']} walks x {m['walk_length']} steps, edge coverage "
+              f"{m['edge_coverage']:.2f}, in {m['timing_s']['total']} s")
     return 0
 
 
@@ -152,7 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"gcrl-bench {version}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    build = sub.add_parser("build", help="generate maze datasets (D4RL maze2d recipe) as Minari datasets")
+    from bench.tasks.nav.layouts import LAYOUTS
+
+    build = sub.add_parser("build", help="generate maze datasets (D4RL maze2d recipe) as Minari datasets, or with "
+                                         "--layout the Plan2Vec table's rendered navigation data sets")
+    build.add_argument("--layout", action="append", choices=list(LAYOUTS),
+                       help="navigation layout to render instead of mazes (repeatable)")
     build.add_argument("--maze", action="append", choices=["umaze", "medium", "large"],
                        help="maze to build (repeatable; default: all three)")
     build.add_argument("--size", help="transitions, e.g. 30k or 1M (default: the profile's size)")

@@ -73,8 +73,18 @@ def test_a_tampered_data_set_is_refused_naming_the_rebuild(tiny_smoke, tmp_path)
     raw = bytearray(images.read_bytes())
     raw[100] ^= 0xFF
     images.write_bytes(bytes(raw))
-    with pytest.raises(ArtifactError, match="python -m bench.tasks.nav.data build --layouts tiny"):
+    with pytest.raises(ArtifactError, match="python -m bench build --layout tiny --profile smoke --seed 0"):
         nav_data.load("tiny", "smoke", 0, root=copy)
+
+
+def test_bench_build_layout_finds_a_built_data_set_and_refuses_maze_options(tiny_smoke, capsys):
+    from bench import cli
+
+    root, _ = tiny_smoke
+    assert cli.main(["build", "--layout", "tiny", "--profile", "smoke", "--root", str(root)]) == 0
+    assert "streets-tiny-smoke-s0: already built" in capsys.readouterr().out
+    assert cli.main(["build", "--layout", "tiny", "--maze", "umaze", "--root", str(root)]) == 2
+    assert "give one or the other" in capsys.readouterr().err
 
 
 def test_hop_distances_equal_breadth_first_search_on_the_street_graph():

@@ -27,7 +27,8 @@ L steps):
 | ``positions`` | [V, 2] float32 | evaluation only: the view's true xy (m) |
 | ``neighbours`` | [V, 4] int64 | evaluation only: the street graph (−1 pads) |
 
-Build: ``python -m bench.tasks.nav.data build --profile quick --seed 0`` (``--layouts tiny,small``), or
+Build: ``python -m bench build --layout tiny --layout small --profile quick --seed 0`` (this module's own
+``python -m bench.tasks.nav.data build --layouts tiny,small`` is the same), or
 ``python -m bench sweep --suite plan2vec_navigation`` builds what its runs need first.
 """
 from __future__ import annotations
@@ -77,7 +78,7 @@ def manifest_path(name: str, root=None) -> Path:
 
 def build_command(name: str) -> str:
     _, layout, profile, seed = name.split("-")
-    return f"python -m bench.tasks.nav.data build --layouts {layout} --profile {profile} --seed {seed[1:]}"
+    return f"python -m bench build --layout {layout} --profile {profile} --seed {seed[1:]}"
 
 
 def _sha256(t: torch.Tensor) -> str:
