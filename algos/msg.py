@@ -282,6 +282,8 @@ def _profile(*, steps, batch, eval_every, log_every, goals, num_critics, hidden,
 _SINGLE_GOAL = {"goal": {"kind": "eval_goal"}}
 _HER_GOALS = {"goal": {"kind": "mixture", "p_current": 0.1, "p_future": 0.6, "p_random": 0.3, "gamma": 0.99}}
 
+# settings that change how the kept policy acts, not what it learned: ``bench eval --set model.eval_action=mode``
+EVALUATION_KEYS = ("model.eval_action",)
 PROFILES = {
     "paper": _profile(steps=1_000_000, batch=256, eval_every=50_000, log_every=1000, goals=_SINGLE_GOAL,
                       num_critics=64, hidden=(256, 256, 256), bc_steps=50_000, autocast=None, goal_dims=None,

@@ -81,11 +81,12 @@ def _cmd_eval(args) -> int:
     from bench.experiments import maze2d
     from bench.core.records import read_record
 
-    metrics = maze2d.rescore(args.record, args.protocol, args.episodes, args.eval_seed)
+    metrics = maze2d.rescore(args.record, args.protocol, args.episodes, args.eval_seed, overrides=args.set or [])
     summary = {p: {k: v for k, v in m.items() if not isinstance(v, list)} for p, m in metrics.items()}
     recorded = (read_record(args.record) or {}).get("metrics", {})
     same = {p: recorded.get(p) == m for p, m in metrics.items()}
-    print(json.dumps({"record": args.record, "metrics": summary, "equals_record": same}, indent=1))
+    print(json.dumps({"record": args.record, "overrides": args.set or [], "metrics": summary, "equals_record": same},
+                     indent=1))
     return 0
 
 
@@ -206,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     rescore.add_argument("--protocol", action="append", help="protocol (repeatable; default: the record's)")
     rescore.add_argument("--episodes", type=int, help="episodes per protocol (default: the record's)")
     rescore.add_argument("--eval-seed", type=int, help="first evaluation seed (default: the record's)")
+    rescore.add_argument("--set", action="append", metavar="KEY=VALUE",
+                         help="an evaluation-time setting (e.g. model.eval_action=mode for MSG); training keys are refused")
     rescore.set_defaults(func=_cmd_eval)
 
     rollouts = sub.add_parser("rollouts", help="draw a finished run's evaluation episodes over the maze (PNG)")

@@ -94,3 +94,19 @@ def test_paths_are_the_first_episodes_of_the_evaluation(finished_run):
     drawn = evaluate.paths(agent.policy, get_maze("umaze"), "single_goal", 3, seed=cfg["eval"]["seed"])
     assert drawn["paths"].shape == (3, 301, 2) and drawn["goals"].shape == (3, 2)
     assert drawn["returns"].tolist() == record["metrics"]["single_goal"]["episode_returns"][:3]
+
+
+def test_bench_eval_set_changes_how_a_kept_policy_acts_and_refuses_training_keys(finished_run, umaze_name, tmp_path):
+    path = tmp_path / "msg.json"
+    record = maze2d.run(maze2d.resolve("msg", "umaze", "smoke", 0, OVERRIDES), path, quiet=True)
+    assert record["status"] == "ok" and record["config"]["model"]["eval_action"] == "sample"
+    agent, _ = maze2d.load_agent(path, overrides=["model.eval_action=mode"])
+    assert type(agent.policy).__name__ == "ProbabilisticActor"  # tanh(loc) under the evaluation's exploration type
+    mode = maze2d.rescore(path, overrides=["model.eval_action=mode"])
+    assert mode == maze2d.rescore(path, overrides=["model.eval_action=mode"])
+    assert maze2d.rescore(path) == record["metrics"]
+    with pytest.raises(ValueError, match="--set model.num_critics: not an evaluation-time key of msg .* valid: "
+                                         "model.eval_action"):
+        maze2d.rescore(path, overrides=["model.num_critics=2"])
+    with pytest.raises(ValueError, match="valid: none for this method"):
+        maze2d.rescore(finished_run[0], overrides=["model.hidden=[8]"])

@@ -359,16 +359,36 @@ def _rerun_command(record: dict, record_path: Path) -> str:
             f"--seed {record['seed']} --out {record_path}")
 
 
-def load_agent(record_path: str | Path, device: str | torch.device = "cpu"):
+# keys that change how a kept policy acts, never what was trained, are a method's ``EVALUATION_KEYS`` (e.g. MSG's
+# ``model.eval_action``): ``bench eval --set`` may change those (protocols, episodes and seed have their own flags)
+
+
+def evaluation_overrides(record: dict, assignments: Iterable[str]) -> dict:
+    """The record's config with evaluation-time ``--set`` values applied; any other key is refused in one line."""
+    cfg = copy.deepcopy(record["config"])
+    module, _ = algos.get(record["config"]["algo"])
+    allowed = tuple(getattr(module, "EVALUATION_KEYS", ()))
+    for assignment in assignments:
+        key = assignment.split("=", 1)[0].strip()
+        if key not in allowed:
+            raise ValueError(f"--set {key}: not an evaluation-time key of {record['algo']} (the kept weights were "
+                             f"trained with the record's value); valid: {', '.join(allowed) or 'none for this method'}")
+        apply_override(cfg, assignment)
+    return cfg
+
+
+def load_agent(record_path: str | Path, device: str | torch.device = "cpu", overrides: Iterable[str] = ()):
     """``(agent, record)``: the agent of a finished run rebuilt from its record's config and its kept weights,
-    refused (ArtifactError naming the run that produces them) when missing, damaged or of another config."""
+    refused (ArtifactError naming the run that produces them) when missing, damaged or of another config.
+    ``overrides``: evaluation-time ``key=value`` settings (:func:`evaluation_overrides`) for the rebuilt agent."""
     record_path = Path(record_path)
     record = read_record(record_path)
     if record is None or record.get("status") != "ok":
         raise artifacts.ArtifactError(f"{record_path} is not a finished run's record")
+    acting_cfg = evaluation_overrides(record, overrides)
     if record["config"].get("acts_with"):  # its model is another run's: rebuilt from that run's kept weights
         module, _ = algos.get(record["config"]["algo"])
-        return acting_agent(record["config"], module, device), record
+        return acting_agent(acting_cfg, module, device), record
     run_name = f"{record['algo']}/{record['maze']}/{record['profile']}-seed{record['seed']}"
     kept = record.get("weights")
     if not kept:
@@ -381,7 +401,7 @@ def load_agent(record_path: str | Path, device: str | torch.device = "cpu"):
                                       f"({state['config_hash'][:12]}…, record {config_hash(record['config'])[:12]}…); "
                                       f"produce them with: {_rerun_command(record, record_path)}")
     module, _ = algos.get(record["config"]["algo"])
-    agent = module.make_agent(record["config"], *state["dims"], torch.device(device))
+    agent = module.make_agent(acting_cfg, *state["dims"], torch.device(device))
     agent.loss_module.load_state_dict(state["loss_module"])
     attach_needed(agent, record["config"], module)
     return agent, record
@@ -395,11 +415,12 @@ def attach_needed(agent, cfg: dict, module) -> None:
 
 
 def rescore(record_path: str | Path, protocols: list[str] | None = None, episodes: int | None = None,
-            seed: int | None = None, device: str = "cpu") -> dict:
+            seed: int | None = None, device: str = "cpu", overrides: Iterable[str] = ()) -> dict:
     """Re-evaluate a finished run's kept policy without retraining (``bench eval``): by default the record's own
-    protocols, episode count and evaluation seed, which reproduces its metrics exactly."""
-    agent, record = load_agent(record_path, device)
-    cfg = copy.deepcopy(record["config"])
+    protocols, episode count and evaluation seed, which reproduces its metrics exactly; ``overrides``: evaluation-time
+    ``key=value`` settings (e.g. ``model.eval_action=mode`` for MSG)."""
+    agent, record = load_agent(record_path, device, overrides)
+    cfg = evaluation_overrides(record, overrides)
     torch.set_num_threads(int(cfg["threads"]))
     for protocol in protocols or []:
         evaluate.check_protocol(protocol)
