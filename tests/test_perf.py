@@ -53,3 +53,15 @@ def test_threads_are_pinned_and_checked(monkeypatch, tmp_path):
         torch.set_num_threads(before)
     with pytest.raises(ValueError, match="--threads must be >= 1"):
         perf.main(Namespace(only=None, full=False, out=str(tmp_path / "p.md"), threads=0))
+
+
+def test_the_floor_group_splits_an_update_into_gemm_and_the_rest(monkeypatch):
+    from bench.perf import floor
+
+    monkeypatch.setattr(floor, "METHODS", ("gcbc",))
+    (row,) = floor.rows(quick=True, peak=100.0)
+    assert row["name"] == "gcbc update (quick)" and row["gflop"] > 0
+    assert row["bound_ms"] == pytest.approx(row["gflop"] / 100.0 * 1e3)
+    assert row["x_bound"] == pytest.approx(row["median_ms"] / row["bound_ms"])
+    assert 0 < row["gemm_share"] <= 1 and row["gemm_ms"] + row["other_ms"] == pytest.approx(row["median_ms"])
+    assert "aten::" in row["top_other_ops"]

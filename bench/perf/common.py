@@ -5,6 +5,9 @@ import statistics
 import time
 
 import torch
+from tensordict import TensorDict
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 
 
 def sync(device) -> None:
@@ -47,3 +50,32 @@ def single_threaded(group: str, make_rows) -> list[dict]:
     for row in rows:
         row.setdefault("elapsed_s", time.perf_counter() - started)
     return rows
+
+
+class MatmulFlops(TorchDispatchMode):
+    """Counts FLOPs of every op torch's flop counter knows (mm/addmm/bmm/baddbmm/conv/...), with torch's formulas.
+    (``FlopCounterMode`` itself trips over TensorDict parameter swaps in its module tracker.)"""
+
+    def __init__(self):
+        super().__init__()
+        self.flops = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        packet = func._overloadpacket
+        if packet in flop_registry:
+            self.flops += flop_registry[packet](*args, **kwargs, out_val=out)
+        return out
+
+
+def synthetic_transitions(n: int, episode_length: int = 900) -> TensorDict:
+    """``n`` random transitions in episodes of ``episode_length``, with the keys the goal samplers read (the cost of
+    the updates does not depend on the data)."""
+    index = torch.arange(n)
+    episode = index // episode_length
+    end = torch.clamp((episode + 1) * episode_length - 1, max=n - 1)
+    return TensorDict({"observation": torch.randn(n, 4), "action": torch.rand(n, 2) * 2 - 1,
+                       "next": {"observation": torch.randn(n, 4), "done": (index == end).unsqueeze(-1)},
+                       "episode": episode, "step": index - episode * episode_length, "episode_end": end},
+                      batch_size=[n])

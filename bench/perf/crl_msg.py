@@ -22,29 +22,10 @@ import time
 import torch
 
 from tensordict import TensorDict
-from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils.flop_counter import flop_registry
 
 from algos import crl, msg
-from bench.perf.common import gemm_peak_gflops
+from bench.perf.common import MatmulFlops, gemm_peak_gflops
 from bench.core.loop import update
-
-
-class MatmulFlops(TorchDispatchMode):
-    """Counts FLOPs of every op torch's flop counter knows (mm/addmm/bmm/baddbmm/conv/...), with torch's formulas.
-    (``FlopCounterMode`` itself trips over TensorDict parameter swaps in its module tracker.)"""
-
-    def __init__(self):
-        super().__init__()
-        self.flops = 0
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        out = func(*args, **kwargs)
-        packet = func._overloadpacket
-        if packet in flop_registry:
-            self.flops += flop_registry[packet](*args, **kwargs, out_val=out)
-        return out
 
 
 def _median(xs):

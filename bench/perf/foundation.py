@@ -4,20 +4,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
-from tensordict import TensorDict
 
-from bench.perf.common import median_ms
-
-
-def _synthetic_transitions(n: int, episode_length: int = 900) -> TensorDict:
-    index = torch.arange(n)
-    episode = index // episode_length
-    end = torch.clamp((episode + 1) * episode_length - 1, max=n - 1)
-    return TensorDict({"observation": torch.randn(n, 4), "action": torch.rand(n, 2) * 2 - 1,
-                       "next": {"observation": torch.randn(n, 4), "done": (index == end).unsqueeze(-1)},
-                       "episode": episode, "step": index - episode * episode_length, "episode_end": end},
-                      batch_size=[n])
+from bench.perf.common import median_ms, synthetic_transitions
 
 
 def generation(quick: bool) -> list[dict]:
@@ -48,7 +36,7 @@ def sampling(quick: bool) -> list[dict]:
     from bench.tasks.maze2d.replay import GoalConditionedSampler
 
     n = 1_000_000 if quick else 4_000_000
-    data = _synthetic_transitions(n)
+    data = synthetic_transitions(n)
     rows = []
     specs = {
         "future goal": {"goal": {"kind": "future", "gamma": 0.99}},
@@ -95,7 +83,7 @@ def gcbc_updates(quick: bool) -> list[dict]:
 
     rows = []
     module, _ = algos.get("gcbc")
-    data = _synthetic_transitions(200_000)
+    data = synthetic_transitions(200_000)
     for profile in ("quick", "paper"):
         cfg = maze2d.resolve("gcbc", "umaze", profile)
         agent = module.make_agent(cfg, 4, 4, 2, "cpu")
