@@ -110,3 +110,11 @@ def test_bench_eval_set_changes_how_a_kept_policy_acts_and_refuses_training_keys
         maze2d.rescore(path, overrides=["model.num_critics=2"])
     with pytest.raises(ValueError, match="valid: none for this method"):
         maze2d.rescore(finished_run[0], overrides=["model.hidden=[8]"])
+
+
+def test_a_record_says_where_its_wall_time_went(finished_run):
+    _, record = finished_run
+    timing = record["timing"]
+    assert set(timing) == {"setup_s", "sample_s", "update_s", "curve_eval_s", "final_eval_s", "pictures_s"}
+    assert all(v >= 0 for v in timing.values()) and timing["update_s"] > 0 and timing["final_eval_s"] > 0
+    assert sum(timing.values()) == pytest.approx(record["wall_time_s"], rel=0.1, abs=0.5)

@@ -192,35 +192,69 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
 
     record = new_record(cfg, name, manifest)
     steps = int(train["steps"])
+    timing = PhaseTimes(setup_s=time.perf_counter() - started)
     try:
         curve, record["resumed_from_step"] = loop.train(
-            agent, sampler.sample, steps, label=f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}",
+            agent, timing.timed("sample_s", sampler.sample), steps, label=f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}",
             log_every=int(train["log_every"]), eval_every=int(train["eval_every"]), checkpoint=checkpoint,
-            evaluate=lambda step: _curve_point(evaluate_all(agent.policy, cfg, maze, cfg["eval"]["curve_episodes"],
-                                                            local_ref, device)),
+            evaluate=timing.timed("curve_eval_s", lambda step: _curve_point(evaluate_all(
+                agent.policy, cfg, maze, cfg["eval"]["curve_episodes"], local_ref, device))),
             logger=logger, quiet=quiet)
+        timing.close_training()
         record["curve"] = curve
         if not quiet:
             print(f"{label}: evaluating ({', '.join(cfg['eval']['protocols'])}; {cfg['eval']['episodes']} episodes "
                   "each)", file=sys.stderr)
-        record["metrics"] = evaluate_all(agent.policy, cfg, maze, cfg["eval"]["episodes"], local_ref, device)
+        record["metrics"] = timing.timed("final_eval_s", evaluate_all)(agent.policy, cfg, maze,
+                                                                        cfg["eval"]["episodes"], local_ref, device)
         record["curve"].append({"step": steps, **_curve_point(record["metrics"])})
         record["status"] = "ok"
         record["train_steps_done"] = steps
     except loop.NonFiniteLoss as error:
+        timing.close_training()
         record["status"] = "failed"
         record["failure"] = loop.failure(error)
         record["train_steps_done"] = error.step
     # On Ctrl-C nothing new is saved: an interrupt can land mid-update; the last periodic checkpoint is consistent.
-    record["wall_time_s"] = time.perf_counter() - started
     if record["status"] == "ok":  # the weights first: the record that names their checksum is the manifest
         record["weights"] = save_weights(agent, cfg, (obs_dim, obs_dim, act_dim), record_path)
-        picture = rollouts_picture(agent.policy, cfg, maze, record_path.with_name(record_path.stem + ".rollouts.png"))
+        picture = timing.timed("pictures_s", rollouts_picture)(
+            agent.policy, cfg, maze, record_path.with_name(record_path.stem + ".rollouts.png"))
         record["pictures"] = {"rollouts": picture.name}
+    record["wall_time_s"] = time.perf_counter() - started
+    record["timing"] = timing.as_dict()
     write_record(record_path, record)
     if record["status"] == "ok":
         checkpoint.remove()
     return record
+
+
+class PhaseTimes:
+    """Where a run's wall time goes, kept in its record as ``timing`` (seconds of this sitting: a resumed run counts
+    from its restart): ``setup_s`` (data, agent, sampler), ``sample_s`` (drawing batches), ``update_s`` (the rest of
+    the training loop: updates, logging, checkpoints), ``curve_eval_s`` (the learning curve's evaluations),
+    ``final_eval_s`` (the record's evaluation) and ``pictures_s``. Host wall time: on CUDA an asynchronous kernel is
+    counted in whichever phase waits for it."""
+
+    def __init__(self, setup_s: float):
+        self.times = {"setup_s": setup_s, "sample_s": 0.0, "update_s": 0.0, "curve_eval_s": 0.0}
+        self.training_started = time.perf_counter()
+
+    def timed(self, phase: str, fn):
+        def call(*args, **kwargs):
+            started = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.times[phase] = self.times.get(phase, 0.0) + time.perf_counter() - started
+        return call
+
+    def close_training(self) -> None:
+        loop_s = time.perf_counter() - self.training_started
+        self.times["update_s"] = loop_s - self.times["sample_s"] - self.times["curve_eval_s"]
+
+    def as_dict(self) -> dict:
+        return {k: round(v, 2) for k, v in self.times.items()}
 
 
 # ------------------------------------------------------------------------------------------------ planners
