@@ -29,6 +29,7 @@ def repo(tmp_path):
     _git(tmp_path, "config", "user.name", "t")
     for seed, (single, multi) in enumerate([(10.0, 50.0), (20.0, 52.0), (30.0, 54.0)]):
         _record(tmp_path, "crl", "umaze", seed, single, multi)
+    _record(tmp_path, "crl", "large", 0, 1.0, 2.0)  # not rerun since: not an "after" record by default
     _git(tmp_path, "add", "-A")
     _git(tmp_path, "commit", "-qm", "before")
     for seed, (single, multi) in enumerate([(12.0, 40.0), (22.0, 42.0), (32.0, 44.0)]):
@@ -55,3 +56,13 @@ def test_compare_refuses_bad_input_in_one_line(repo):
         compare.compare("qrl_maze2d", "HEAD", ["nope"], results_dir=repo / "results")
     with pytest.raises(ValueError, match="--against: 'no-such-rev' is not a git revision"):
         compare.compare("qrl_maze2d", "no-such-rev", ["crl"], results_dir=repo / "results")
+
+
+def test_after_holds_only_the_records_rerun_since_the_revision_unless_all_records(repo):
+    rows = compare.compare("qrl_maze2d", "HEAD", ["crl"], results_dir=repo / "results")
+    large = {r["setting"]: r for r in rows if r["maze"] == "large"}
+    assert large["single-goal"]["before"] == (1.0, pytest.approx(float("nan"), nan_ok=True), 1)
+    assert large["single-goal"]["after"][2] == 0
+    rows = compare.compare("qrl_maze2d", "HEAD", ["crl"], results_dir=repo / "results", changed_only=False)
+    large = {r["setting"]: r for r in rows if r["maze"] == "large"}
+    assert large["single-goal"]["after"][:1] == (1.0,) and large["single-goal"]["after"][2] == 1

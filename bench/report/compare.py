@@ -3,7 +3,8 @@ moved (a fidelity rerun, a new default) and whether the move is beyond the seeds
 
 Both sides are read the same way: the records under ``results/runs/<suite>/`` (now: the working tree; before:
 ``git show <revision>:<path>``, brought to the current schema by bench.core.migrate), ok records only, one value per
-run and protocol of the suite's metric. A cell is mean ± sample std over seeds; ``shift`` is (after − before) over
+run and protocol of the suite's metric. "After" holds only the records rerun since the revision unless
+``--all-records``. A cell is mean ± sample std over seeds; ``shift`` is (after − before) over
 the pooled std ``sqrt((s_b² + s_a²) / 2)``, blank when either side has fewer than two seeds. Reads records only.
 """
 from __future__ import annotations
@@ -25,6 +26,7 @@ def records_at(revision: str, suite: str, results_dir: str | Path = "results") -
     try:
         top = _git(root.parent.parent, "rev-parse", "--show-toplevel").strip()
         listing = _git(top, "ls-tree", "-r", "--name-only", revision, "--", str(root.relative_to(top))).split()
+        results_rel = Path(results_dir).resolve().relative_to(top)
     except subprocess.CalledProcessError as error:
         raise ValueError(f"--against: {revision!r} is not a git revision of the repository holding {root} "
                          f"({error.stderr.strip()})") from None
@@ -38,6 +40,7 @@ def records_at(revision: str, suite: str, results_dir: str | Path = "results") -
         except (json.JSONDecodeError, ValueError):
             continue  # not a record (or one no migration reads): the comparison is over records only
         if rec.get("status") == "ok":
+            rec["_path"] = str(Path(path).relative_to(results_rel))  # as load_records names it
             out.append(rec)
     return out
 
@@ -55,8 +58,11 @@ def _pooled_shift(before: tuple, after: tuple) -> float:
 
 
 def compare(suite_name: str, revision: str, methods: list[str] | None = None, results_dir: str | Path = "results",
-            profile: str = "quick") -> list[dict]:
-    """One row per (method, maze, setting) present on either side: before/after (mean, std, n) and the shift."""
+            profile: str = "quick", changed_only: bool = True) -> list[dict]:
+    """One row per (method, maze, setting) present on either side: before/after (mean, std, n) and the shift.
+    ``changed_only``: "after" counts only the records rerun since the revision (config hash or metrics differ from
+    the revision's record at the same path, or new), so that a half-finished rerun is not mixed with the records
+    it has not replaced yet."""
     suite = suites.load_suite(suite_name)
     metric = suite.get("metric", "normalized_d4rl")
     known = [m["algo"] for m in suite["methods"] if m.get("algo")]
@@ -68,6 +74,9 @@ def compare(suite_name: str, revision: str, methods: list[str] | None = None, re
     then = records_at(revision, suite_name, results_dir)
     now = [r for r in now if r.get("status") == "ok" and r.get("profile") == profile]
     then = [r for r in then if r.get("profile") == profile]
+    if changed_only:
+        old = {r["_path"]: (r.get("config_hash"), r.get("metrics")) for r in then}
+        now = [r for r in now if old.get(r["_path"]) != (r.get("config_hash"), r.get("metrics"))]
     rows = []
     for algo in wanted:
         for maze in suite["mazes"]:
@@ -103,11 +112,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--methods", help="comma list of registry names (default: every method of the suite)")
     parser.add_argument("--profile", default="quick", help="profile of the records compared (default quick)")
     parser.add_argument("--results-dir", default="results")
+    parser.add_argument("--all-records", action="store_true",
+                        help="'after' = every record now (default: only those rerun since the revision)")
     return parser
 
 
 def main(args: argparse.Namespace) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
-    rows = compare(args.suite, args.against, methods, args.results_dir, args.profile)
+    rows = compare(args.suite, args.against, methods, args.results_dir, args.profile,
+                   changed_only=not args.all_records)
     print(markdown(rows, args.against))
     return 0
