@@ -27,13 +27,11 @@ L steps):
 | ``positions`` | [V, 2] float32 | evaluation only: the view's true xy (m) |
 | ``neighbours`` | [V, 4] int64 | evaluation only: the street graph (−1 pads) |
 
-Build: ``python -m bench build --layout tiny --layout small --profile quick --seed 0`` (this module's own
-``python -m bench.tasks.nav.data build --layouts tiny,small`` is the same), or
+Build: ``python -m bench build --layout tiny --layout small --profile quick --seed 0``, or
 ``python -m bench sweep --suite plan2vec_navigation`` builds what its runs need first.
 """
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
@@ -44,7 +42,7 @@ from tensordict import TensorDict
 from bench.core import artifacts
 from bench.core.artifacts import ArtifactError
 from bench.tasks.maze2d.datasets import dataset_root
-from bench.tasks.nav.layouts import LAYOUTS, Layout, check_layout, get_layout
+from bench.tasks.nav.layouts import Layout, check_layout, get_layout
 
 RECIPE = "street-grid views + uniform random walks (bench.tasks.nav)"
 RECIPE_VERSION = 1
@@ -190,23 +188,3 @@ def ensure(layouts, profile: str, seed: int = 0, root=None, quiet: bool = True) 
             artifacts.note(f"navigation data set {name} {artifacts.describe(manifest_path(name, root), files)}: "
                            f"building it")
             build(layout, profile, seed, root, quiet)
-
-
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.tasks.nav.data", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    b = sub.add_parser("build", help="render views and draw walks")
-    b.add_argument("--profile", default="quick", choices=list(PROFILES))
-    b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--layouts", default=",".join(LAYOUTS))
-    b.add_argument("--root", default=None)
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
-    for layout in [check_layout(x) for x in args.layouts.split(",") if x]:
-        m = build(layout, args.profile, args.seed, args.root)
-        print(f"{m['name']}: {m['nodes']} views, {m['walks']} walks x {m['walk_length']} steps, edge coverage "
-              f"{m['edge_coverage']:.2f}, in {m['timing_s']['total']} s")
-
-
-if __name__ == "__main__":
-    main()
