@@ -393,12 +393,10 @@ def _rerun_command(record: dict, record_path: Path) -> str:
             f"--seed {record['seed']} --out {record_path}")
 
 
-# keys that change how a kept policy acts, never what was trained, are a method's ``EVALUATION_KEYS`` (e.g. MSG's
-# ``model.eval_action``): ``bench eval --set`` may change those (protocols, episodes and seed have their own flags)
-
-
 def evaluation_overrides(record: dict, assignments: Iterable[str]) -> dict:
-    """The record's config with evaluation-time ``--set`` values applied; any other key is refused in one line."""
+    """The record's config with evaluation-time ``--set`` values applied: only keys the method lists in its
+    ``EVALUATION_KEYS`` (how a kept policy acts, never what was trained, e.g. MSG's ``model.eval_action``; protocols,
+    episodes and seed have their own flags). Any other key is refused in one line."""
     cfg = copy.deepcopy(record["config"])
     module, _ = algos.get(record["config"]["algo"])
     allowed = tuple(getattr(module, "EVALUATION_KEYS", ()))
