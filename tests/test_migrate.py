@@ -38,9 +38,9 @@ def runner_config(record: dict) -> dict:
     return cfg
 
 
-# Methods whose training the fidelity pass (issue 14: the authors' goal laws, update orders, likelihoods) changes
-# after the schema-2 migration: their committed records may be stale until their rows are rerun; every other
-# method's records must stay current.
+# Methods whose training the fidelity pass (issue 14: the authors' goal laws, update orders, likelihoods) changed
+# after the schema-2 migration: their schema-1 records migrate to a config that is no longer today's (their rows
+# were rerun since); every other method's migrated records must be today's config exactly.
 FIDELITY_PASS = {"qrl", "crl", "msg", "msg_her"}
 
 
@@ -123,13 +123,13 @@ def test_bench_migrate_rewrites_in_place_and_counts(tmp_path, capsys):
 
 
 def test_committed_records_are_current_and_kept_by_a_sweep():
-    """Every committed record (results/runs) is at the current schema with a hash of its own config; a sweep keeps
-    it (today's resolved config hashes the same) unless its method's training changed in the fidelity pass, and
-    then it is stale (rerun), never at another schema or corrupt."""
+    """Every committed record (results/runs) is at the current schema with a hash of its own config, and a sweep
+    keeps it: today's resolved config hashes the same (the fidelity pass's rows are all rerun), never stale, at
+    another schema or corrupt."""
     paths = sorted((REPO / "results" / "runs").rglob("*.json"))
     assert len(paths) >= 101
     for path in paths:
         rec = json.loads(path.read_text())
         assert rec["schema"] == SCHEMA_VERSION and rec["runner"]["config_hash"] == config_hash(rec["config"]), path
         state = suites.classify_record(path, config_hash(runner_config(rec)))[0]
-        assert state == "ok" or (state == "stale" and rec["algo"] in FIDELITY_PASS), (path, state)
+        assert state == "ok", (path, state)
