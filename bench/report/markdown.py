@@ -73,7 +73,10 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
           f"- **regenerate this report**: `{report_cmd}`"]
     cmds = [c for c in sweep_cmds if c]
     if cmds:
-        L.append("- **regenerate the runs**: " + "; ".join(f"`{c}`" for c in cmds))
+        every = " ".join([suites.CLI, "sweep", "--suite", shlex.quote(suite["name"]), "--profile", profile,
+                          "--seeds", ",".join(map(str, seeds)) + ("," if len(seeds) == 1 else "")])
+        L.append(f"- **regenerate the runs**: `{every}` (finished runs are kept); these records came from "
+                 + "; ".join(f"`{c}`" for c in cmds))
     L.append(f"- generated {time.strftime('%Y-%m-%d %H:%M:%S %Z')} from result records only")
     L += ["", f"## Results ({suite.get('metric_label', '')})", "",
           "Each cell: ours `mean ± std (n seeds; eval se)` (sample std over seeds; *eval se*: the standard error of the mean from the evaluation episodes alone) · the seed document's published value. "
