@@ -11,6 +11,9 @@ A DDPM over whole trajectory windows. A window of ``H`` consecutive steps of one
 
 each column mapped to [−1, 1] by the data set's per-dimension limits (the authors' ``LimitsNormalizer``:
 ``2 (v − min) / (max − min) − 1``; the inverse clips to [−1, 1] first).
+With ``model.stride = k > 1`` (a CPU deviation, quick profile) the ``H`` env steps of a plan become ``H / k`` rows
+``k`` steps apart: row ``h`` holds ``s_{hk}`` and the mean of ``a_{hk} .. a_{hk+k−1}``; acting interpolates the planned
+states linearly to every step and holds each row's action for its ``k`` steps.
 
 1. **Forward noising** (cosine schedule, Nichol & Dhariwal, ``s = 0.008``, ``T`` steps, β clipped to 0.999):
    :math:`\bar α_t = f(\tfrac{t+1}{T}) / f(0),\ f(u) = \cos^2\!\big(\tfrac{u + s}{1 + s}\tfrac{π}{2}\big)`,
@@ -74,8 +77,10 @@ Deviations
 | ``GUIDED_PROFILES``: ``guide_scale = 0.1``, ``guide_steps = 2``, ``guide_t_stopgrad = 2``, scaled by ``σ_t^2`` | no guided maze2d config exists | The authors' locomotion values (``config/locomotion.py``, branch ``main``), their only guided config. |
 | ``GUIDED_PROFILES``: ``J = −mean_h max_c d_c(f_c(s_h), f_c(g))`` of the kept QRL run of the same maze, seed and profile (:class:`QRLGuide`; suite ``needs``) | not given (the QRL paper: "QRL value as guidance") | MPPI with QRL value's cost on the plan's own states (``algos/mppi.py``), a mean so the scale does not depend on ``H``. |
 | quick: ``model.dim = 8`` (channels 8 → 32 → 64) | 32 (32 → 128 → 256) | 2-core CPU budget: an update at ``dim = 16``, batch 32 took 0.44 / 0.79 / 1.10 s on umaze / medium / large, at ``dim = 8``, batch 16 0.09 / 0.13 / 0.17 s (loaded machine, docs/methods/diffuser.md). |
-| quick: ``train.steps = 5,000``, ``train.batch_size = 16`` | 2,000,000 / 64 | CPU budget: ~8–15 min per run on one thread of a loaded 2-core CPU. |
-| quick: ``optim.ema_every = 1``, ``optim.ema_start = 500`` | 10 / 2,000 | The EMA's half-life at decay 0.995 is ~140 updates: every 10 steps it would average over ~1,400 steps, a third of a 5k-step run. |
+| quick: ``model.stride = 4``: a window's rows are 4 steps apart (``H / 4`` rows: 32 / 64 / 96), row ``h`` = ``[mean(a_{4h} .. a_{4h+3}), s_{4h}]``; acting interpolates the planned states linearly to every step and holds each row's action for its 4 steps | 1 (every step a row) | The cost curve (docs/methods/diffuser.md): on umaze the controller scores 64 / 87 / 94 / 114 single-goal after 5k / 10k / 15k / 20k steps at stride 4, 1 / 67 after 5k / 10k at stride 1, whose update also costs ~1.5× more. The mean action is the one that moves the ball as the data's 4 actions did. |
+| quick: ``train.steps = 20,000``, ``train.batch_size = 16`` | 2,000,000 / 64 | CPU budget: ~11–20 min per run on one thread of the 2-core CPU. |
+| quick: ``optim.lr = 1e-3`` | 2e-4 | At the CPU budget the larger step learns faster: umaze, stride 1, 5k steps, controller: 1.2 / 34.8 (single / multi) against −5.5 / 28.9 at 2e-4. |
+| quick: ``optim.ema_every = 1``, ``optim.ema_start = 500`` | 10 / 2,000 | The EMA's half-life at decay 0.995 is ~140 updates: every 10 steps it would average over ~1,400 steps, 7 % of a 20k-step run. |
 | quick: ``planner.sampling_steps = 32`` (DDIM, η = 0) | the full DDPM chain (64 / 256 / 256 steps) | Evaluation time: planning 500 episodes with 256 U-Net calls per batch on CPU. |
 | smoke: ``train.steps = 30``, ``batch_size = 8``, ``model.dim = 8``, ``dim_mults = [1, 2]``, ``horizon = 32``, ``diffusion_steps = 8``, ``ema_start = 10``, ``sampling_steps = 4`` | the paper configuration | Plumbing check in seconds, not meant to plan. |
 """
@@ -257,7 +262,8 @@ class DiffuserLoss(LossModule):
 
     Args:
         network: ``(x [B, H, D], t [B]) → [B, H, D]`` (a :class:`TemporalUnet`).
-        act_dim, obs_dim, horizon: window layout.
+        act_dim, obs_dim, horizon: window layout (``horizon`` rows).
+        stride: environment steps between consecutive rows (1: every step, the authors' windows).
         diffusion_steps: ``T``.
         predict_epsilon: the network predicts ε (else ``x^0``, the maze2d setting).
         clip_denoised: clip ``x̂^0`` to [−1, 1] when sampling.
@@ -280,8 +286,10 @@ class DiffuserLoss(LossModule):
 
     def __init__(self, network: nn.Module, act_dim: int, obs_dim: int, horizon: int, diffusion_steps: int,
                  predict_epsilon: bool = False, clip_denoised: bool = True, action_weight: float = 1.0,
-                 loss_discount: float = 1.0, ema_decay: float = 0.995, ema_every: int = 10, ema_start: int = 2000):
+                 loss_discount: float = 1.0, ema_decay: float = 0.995, ema_every: int = 10, ema_start: int = 2000,
+                 stride: int = 1):
         super().__init__()
+        self.stride = int(stride)
         self.network = network
         self.ema_network = copy.deepcopy(network).requires_grad_(False)
         self.normalizer = LimitsNormalizer(act_dim, obs_dim)
@@ -489,6 +497,16 @@ def track_plan(plan_obs: torch.Tensor, state: torch.Tensor, t: int, pos_gain: fl
     return pos_gain * (waypoint[:, :2] - state[:, :2]) + vel_gain * (waypoint[:, 2:] - state[:, 2:])
 
 
+def interpolate_rows(plan: torch.Tensor, stride: int) -> torch.Tensor:
+    """``[N, R, D] → [N, (R − 1) k + 1, D]``: rows ``k = stride`` steps apart, linearly interpolated to every
+    environment step (the identity for ``k = 1``)."""
+    if stride == 1:
+        return plan
+    frac = torch.arange(stride, dtype=plan.dtype, device=plan.device)[None, None, :, None] / stride
+    between = plan[:, :-1, None] + frac * (plan[:, 1:, None] - plan[:, :-1, None])
+    return torch.cat([between.flatten(1, 2), plan[:, -1:]], dim=1)
+
+
 def open_loop_action(plan_act: torch.Tensor, t: int) -> torch.Tensor:
     """The plan's own action at episode step ``t`` (``plan_act [N, H, A]`` unnormalised); 0 after the plan."""
     if t < plan_act.shape[1]:
@@ -568,8 +586,9 @@ class DiffuserPolicy(nn.Module):
         n = observation.shape[0]
         if (self._plan_obs is None or self._plan_obs.shape[0] != n
                 or (self.replan_every and self._t % self.replan_every == 0)):
-            plan = self.plan(observation, goal)
-            self._plan_act, self._plan_obs = plan[..., :self.diffusion.act_dim], plan[..., self.diffusion.act_dim:]
+            plan, k, a = self.plan(observation, goal), self.diffusion.stride, self.diffusion.act_dim
+            # every step's waypoint between rows; each row's (mean) action held for the k steps it stands for
+            self._plan_act, self._plan_obs = plan[..., :a].repeat_interleave(k, 1), interpolate_rows(plan[..., a:], k)
             self._t = 0
         if self.controller == "tracking":
             action = track_plan(self._plan_obs, observation, self._t, self.pos_gain, self.vel_gain)
@@ -598,26 +617,30 @@ def authors_segments(observation: torch.Tensor, next_observation: torch.Tensor, 
     return torch.cat([cut.new_zeros(1), cut]).long().cumsum(0)
 
 
-def window_starts(segment: torch.Tensor, horizon: int) -> torch.Tensor:
-    """Flat indices ``i`` whose window ``i .. i + H − 1`` lies in one segment (``segment`` sorted, contiguous)."""
-    n = segment.shape[0]
-    if n < horizon:
+def window_starts(segment: torch.Tensor, horizon: int, stride: int = 1) -> torch.Tensor:
+    """Flat indices ``i`` whose window (the ``H k`` steps ``i .. i + H k − 1``, ``k`` = ``stride``) lies in one segment
+    (``segment`` sorted, contiguous)."""
+    n, span = segment.shape[0], horizon * stride
+    if n < span:
         return torch.zeros(0, dtype=torch.long, device=segment.device)
-    i = torch.arange(n - horizon + 1, device=segment.device)
-    return i[segment[i] == segment[i + horizon - 1]]
+    i = torch.arange(n - span + 1, device=segment.device)
+    return i[segment[i] == segment[i + span - 1]]
 
 
 def windows_from_episodes(observation: torch.Tensor, action: torch.Tensor, segment: torch.Tensor, horizon: int,
-                          starts: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                          starts: torch.Tensor | None = None, stride: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     """``(windows [B, H, A+O], starts [B])``: ``[a_t, s_t]`` rows of ``H`` consecutive transitions of one segment
-    (``episode`` or :func:`authors_segments`), unnormalised. ``starts``: flat start indices (every valid start when
-    ``None``; each must be valid). No padding: segments shorter than ``H`` give no window (``use_padding=False``)."""
+    (``episode`` or :func:`authors_segments`), unnormalised; with ``stride = k > 1``, row ``h`` holds ``s_{hk}`` and the
+    mean of ``a_{hk} .. a_{hk+k−1}`` (the actions that take ``s_{hk}`` towards ``s_{(h+1)k}``). ``starts``: flat start
+    indices (every valid start when ``None``; each must be valid). No padding: a segment shorter than a window
+    (``H k`` steps) gives none (``use_padding=False``)."""
     if starts is None:
-        starts = window_starts(segment, horizon)
-    idx = starts[:, None] + torch.arange(horizon, device=starts.device)
-    if (segment[idx[:, 0]] != segment[idx[:, -1]]).any():
+        starts = window_starts(segment, horizon, stride)
+    steps = starts[:, None] + torch.arange(horizon * stride, device=starts.device)
+    if (segment[steps[:, 0]] != segment[steps[:, -1]]).any():
         raise ValueError("windows_from_episodes: a window crosses a segment boundary")
-    return torch.cat([action[idx], observation[idx]], dim=-1), starts
+    actions = action[steps].unflatten(1, (horizon, stride)).mean(2) if stride > 1 else action[steps]
+    return torch.cat([actions, observation[steps[:, ::stride]]], dim=-1), starts
 
 
 class WindowSampler:
@@ -626,18 +649,18 @@ class WindowSampler:
     flat transition TensorDict (docs/interfaces.md)."""
 
     def __init__(self, data: TensorDictBase, horizon: int, batch_size: int, normalizer: LimitsNormalizer,
-                 segment: torch.Tensor, generator: torch.Generator | None = None):
+                 segment: torch.Tensor, generator: torch.Generator | None = None, stride: int = 1):
         self.obs, self.act = data.get("observation"), data.get("action")
-        self.segment, self.horizon, self.batch_size = segment, int(horizon), int(batch_size)
+        self.segment, self.horizon, self.batch_size, self.stride = segment, int(horizon), int(batch_size), int(stride)
         self.normalizer, self.generator = normalizer, generator
-        self.starts = window_starts(segment, horizon)
+        self.starts = window_starts(segment, horizon, self.stride)
         if self.starts.numel() == 0:
-            raise ValueError(f"no segment holds a window of {horizon} steps")
+            raise ValueError(f"no segment holds a window of {horizon} rows {self.stride} steps apart")
 
     def sample(self) -> TensorDict:
         pick = torch.randint(0, self.starts.numel(), (self.batch_size,), generator=self.generator,
                              device=self.starts.device)
-        x, _ = windows_from_episodes(self.obs, self.act, self.segment, self.horizon, self.starts[pick])
+        x, _ = windows_from_episodes(self.obs, self.act, self.segment, self.horizon, self.starts[pick], self.stride)
         return TensorDict({"trajectories": self.normalizer.normalize(x)}, batch_size=[self.batch_size])
 
 
@@ -658,23 +681,25 @@ _BASE_PROFILES: dict[str, dict] = {
     "paper": {
         "train": {"steps": 2_000_000, "batch_size": 64, "eval_every": 200_000, "log_every": 1000},
         "sampler": _SAMPLER,
-        "model": {"horizon": _PAPER_HORIZON, "dim": 32, "dim_mults": [1, 4, 8], "kernel_size": 5, "n_groups": 8},
+        "model": {"horizon": _PAPER_HORIZON, "stride": 1, "dim": 32, "dim_mults": [1, 4, 8], "kernel_size": 5,
+                  "n_groups": 8},
         "loss": {"diffusion_steps": _PAPER_DIFFUSION_STEPS, **_LOSS},
         "optim": {"lr": 2e-4, "ema_decay": 0.995, "ema_every": 10, "ema_start": 2000},
         "planner": _PLANNER,
     },
     "quick": {
-        "train": {"steps": 5_000, "batch_size": 16, "eval_every": 2_500, "log_every": 100},
+        "train": {"steps": 20_000, "batch_size": 16, "eval_every": 10_000, "log_every": 100},
         "sampler": _SAMPLER,
-        "model": {"horizon": _PAPER_HORIZON, "dim": 8, "dim_mults": [1, 4, 8], "kernel_size": 5, "n_groups": 8},
+        "model": {"horizon": _PAPER_HORIZON, "stride": 4, "dim": 8, "dim_mults": [1, 4, 8], "kernel_size": 5,
+                  "n_groups": 8},
         "loss": {"diffusion_steps": _PAPER_DIFFUSION_STEPS, **_LOSS},
-        "optim": {"lr": 2e-4, "ema_decay": 0.995, "ema_every": 1, "ema_start": 500},
+        "optim": {"lr": 1e-3, "ema_decay": 0.995, "ema_every": 1, "ema_start": 500},
         "planner": {**_PLANNER, "sampling_steps": 32},
     },
     "smoke": {
         "train": {"steps": 30, "batch_size": 8, "eval_every": 30, "log_every": 10},
         "sampler": _SAMPLER,
-        "model": {"horizon": 32, "dim": 8, "dim_mults": [1, 2], "kernel_size": 5, "n_groups": 8},
+        "model": {"horizon": 32, "stride": 1, "dim": 8, "dim_mults": [1, 2], "kernel_size": 5, "n_groups": 8},
         "loss": {"diffusion_steps": 8, **_LOSS},
         "optim": {"lr": 2e-4, "ema_decay": 0.995, "ema_every": 10, "ema_start": 10},
         "planner": {**_PLANNER, "sampling_steps": 4},
@@ -700,7 +725,7 @@ OPEN_LOOP_PROFILES = _variant(_BASE_PROFILES, controller="open_loop")  # ``diffu
 PROFILES = _acting_with_diffuser(_BASE_PROFILES)  # ``diffuser_controller``: the authors' tracking controller
 GUIDED_PROFILES = _acting_with_diffuser(_variant(_BASE_PROFILES, controller="open_loop", guide="qrl"), "qrl")
 
-CONFIG_RANGES = {"model.dim": (1, None), "model.kernel_size": (1, None), "model.n_groups": (1, None),
+CONFIG_RANGES = {"model.dim": (1, None), "model.stride": (1, None), "model.kernel_size": (1, None), "model.n_groups": (1, None),
                  "optim.lr": (0.0, None), "optim.ema_decay": (0.0, 1.0), "optim.ema_every": (1, None),
                  "optim.ema_start": (0, None), "loss.action_weight": (0.0, None), "loss.loss_discount": (0.0, None),
                  "planner.sampling_steps": (1, None), "planner.ddim_eta": (0.0, 1.0), "planner.replan_every": (0, None),
@@ -720,11 +745,15 @@ def per_maze(value, maze: str | None, key: str) -> int:
 def build_loss(cfg: dict, obs_dim: int, act_dim: int, device) -> DiffuserLoss:
     m, lc, o = cfg["model"], cfg["loss"], cfg["optim"]
     maze = cfg.get("maze")
-    horizon = per_maze(m["horizon"], maze, "model.horizon")
-    net = TemporalUnet(horizon, act_dim + obs_dim, m["dim"], tuple(m["dim_mults"]), m["kernel_size"], m["n_groups"])
-    loss = DiffuserLoss(net, act_dim, obs_dim, horizon, per_maze(lc["diffusion_steps"], maze, "loss.diffusion_steps"),
+    steps, stride = per_maze(m["horizon"], maze, "model.horizon"), int(m.get("stride", 1))
+    if steps % stride:
+        raise ValueError(f"model.stride: {stride} does not divide model.horizon = {steps} (maze {maze}); "
+                         f"valid: a divisor of the horizon")
+    rows = steps // stride
+    net = TemporalUnet(rows, act_dim + obs_dim, m["dim"], tuple(m["dim_mults"]), m["kernel_size"], m["n_groups"])
+    loss = DiffuserLoss(net, act_dim, obs_dim, rows, per_maze(lc["diffusion_steps"], maze, "loss.diffusion_steps"),
                         lc["predict_epsilon"], lc["clip_denoised"], lc["action_weight"], lc["loss_discount"],
-                        o["ema_decay"], o["ema_every"], o["ema_start"])
+                        o["ema_decay"], o["ema_every"], o["ema_start"], stride)
     return loss.to(device)
 
 
@@ -762,7 +791,8 @@ def make_sampler(cfg: dict, agent: Agent, data: TensorDictBase, maze, device) ->
     else:
         raise ValueError(f"sampler.windows.segments: unknown {w['segments']!r}; valid: eval_goal, episode")
     generator = torch.Generator(device=device).manual_seed(int(cfg["seed"]))
-    return WindowSampler(data, loss.horizon, int(cfg["train"]["batch_size"]), loss.normalizer, segment, generator)
+    return WindowSampler(data, loss.horizon, int(cfg["train"]["batch_size"]), loss.normalizer, segment, generator,
+                         loss.stride)
 
 
 class QRLGuide:

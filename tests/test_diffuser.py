@@ -326,6 +326,39 @@ def test_windows_lie_in_one_segment_actions_first():
         D.windows_from_episodes(obs, act, segment, H, torch.tensor([5]))
 
 
+def test_strided_windows_take_every_kth_state_and_the_mean_action_of_its_k_steps():
+    n, H, k = 30, 4, 3
+    segment = torch.tensor([0] * 13 + [1] * 17)
+    obs = torch.arange(n * 4, dtype=torch.float32).reshape(n, 4)
+    act = torch.randn(n, 2, generator=torch.Generator().manual_seed(0))
+    windows, starts = D.windows_from_episodes(obs, act, segment, H, stride=k)
+    # a window spans H k = 12 steps: segment 0 holds starts 0..1, segment 1 starts 13..18
+    assert starts.tolist() == [0, 1] + list(range(13, 19))
+    for w, i in zip(windows, starts.tolist()):
+        torch.testing.assert_close(w[:, 2:], obs[i:i + H * k:k])
+        torch.testing.assert_close(w[:, :2], act[i:i + H * k].reshape(H, k, 2).mean(1))
+    assert D.window_starts(segment, H, 1).tolist() == list(range(0, 10)) + list(range(13, 27))
+
+
+def test_interpolated_rows_pass_through_every_row_and_are_linear_between():
+    plan = torch.randn(2, 5, 6)
+    assert D.interpolate_rows(plan, 1) is plan
+    full = D.interpolate_rows(plan, 4)
+    assert full.shape == (2, 17, 6)
+    torch.testing.assert_close(full[:, ::4], plan)  # every row kept, in place
+    torch.testing.assert_close(full[:, 1], 0.75 * plan[:, 0] + 0.25 * plan[:, 1])
+    torch.testing.assert_close(full[:, 14], 0.5 * plan[:, 3] + 0.5 * plan[:, 4])
+
+
+def test_stride_must_divide_the_horizon_and_sets_the_networks_rows():
+    cfg = copy.deepcopy(D.PROFILES["paper"])
+    cfg["maze"], cfg["model"]["stride"] = "large", 4
+    L = D.build_loss(cfg, 4, 2, "cpu")
+    assert (L.horizon, L.stride) == (96, 4)
+    cfg["model"]["stride"] = 5
+    with pytest.raises(ValueError, match="model.stride: 5 does not divide model.horizon = 384"):
+        D.build_loss(cfg, 4, 2, "cpu")
+
 def test_authors_segments_cut_at_discontinuities_and_when_leaving_the_goal():
     # a 1-d walk along x: 0 → 3 → back, goal at x = 3 (radius 0.5); a teleport after index 12
     x = torch.tensor([0, 1, 2, 3, 3, 2, 1, 0, 1, 2, 3, 2, 1, 7, 8], dtype=torch.float32)
@@ -395,11 +428,13 @@ def test_profiles_resolve_the_authors_per_maze_horizons_and_steps():
         D.per_maze({"umaze": 1}, "giant", "model.horizon")
 
 
-@pytest.mark.parametrize("profiles", [D.PROFILES, D.OPEN_LOOP_PROFILES])
-def test_agent_trains_in_the_loop_and_its_policy_acts_reproducibly(profiles):
+@pytest.mark.parametrize("profiles,stride", [(D.PROFILES, 1), (D.OPEN_LOOP_PROFILES, 1), (D.PROFILES, 2),
+                                              (D.OPEN_LOOP_PROFILES, 2)])
+def test_agent_trains_in_the_loop_and_its_policy_acts_reproducibly(profiles, stride):
     cfg = smoke_cfg(profiles=profiles)
+    cfg["model"]["stride"] = stride
     agent = D.make_agent(cfg, 4, 4, 2, "cpu")
-    n, H = 500, cfg["model"]["horizon"]
+    n, H = 500, cfg["model"]["horizon"] // stride
     g = torch.Generator().manual_seed(0)
     data = TensorDict({"observation": torch.randn(n, 4, generator=g), "action": torch.rand(n, 2, generator=g) * 2 - 1},
                       [n])
@@ -407,7 +442,8 @@ def test_agent_trains_in_the_loop_and_its_policy_acts_reproducibly(profiles):
     with pytest.raises(RuntimeError, match="normaliser"):
         policy(TensorDict({"observation": torch.zeros(2, 4), "goal": torch.zeros(2, 4)}, [2]))
     agent.loss_module.normalizer.fit(data["action"], data["observation"])
-    sampler = D.WindowSampler(data, H, cfg["train"]["batch_size"], agent.loss_module.normalizer, torch.arange(n) // 100)
+    sampler = D.WindowSampler(data, H, cfg["train"]["batch_size"], agent.loss_module.normalizer, torch.arange(n) // 100,
+                              stride=stride)
     for step in range(3):
         _, _, total = update(agent, sampler.sample())
         agent.on_step(step + 1)
@@ -429,13 +465,14 @@ def test_agent_trains_in_the_loop_and_its_policy_acts_reproducibly(profiles):
     torch.testing.assert_close(plan[:, 0, 2:], obs, atol=1e-5, rtol=0)  # the plan starts at the state …
     torch.testing.assert_close(plan[:, -1, 2:], goal, atol=1e-5, rtol=0)  # … and ends at the goal state
     if cfg["planner"]["controller"] == "open_loop":
-        torch.testing.assert_close(first[0], plan[:, 0, :2].clamp(-1, 1))
+        for t in range(3):  # each row's action held for the stride's steps
+            torch.testing.assert_close(first[t], plan[:, t // stride, :2].clamp(-1, 1))
     policy.module.reset(3)
     assert policy.module.last_plans() is None
     act(obs, goal)
-    drawn = policy.module.last_plans()  # what the rollout pictures draw beside the paths
-    assert drawn.shape == (3, H, 2)
-    torch.testing.assert_close(drawn, plan[..., 2:4])
+    drawn = policy.module.last_plans()  # what the rollout pictures draw beside the paths: every step's waypoint
+    assert drawn.shape == (3, (H - 1) * stride + 1, 2)
+    torch.testing.assert_close(drawn[:, ::stride], plan[..., 2:4])
 
 
 def test_guided_profile_needs_a_guide_and_uses_it():
