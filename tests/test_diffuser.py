@@ -594,3 +594,43 @@ def test_free_fraction_counts_plan_states_in_open_cells():
     assert maze.free_fraction(open_xy) == 1.0 and maze.free_fraction(wall_xy) == 0.0
     both = np.stack([open_xy[:len(wall_xy)], wall_xy[:len(open_xy)]])
     assert maze.free_fraction(both) == 0.5
+
+
+def _plans_and_walks(agent, maze, n: int = 32):
+    """Plans between random open cells and Gaussian random walks from the same starts with the plans' own rms step."""
+    rng = np.random.default_rng(0)
+    cells = maze.open_cells
+    starts = np.array([maze.cell_to_xy(cells[i]) for i in rng.integers(len(cells), size=n)])
+    goals = np.array([maze.cell_to_xy(cells[i]) for i in rng.integers(len(cells), size=n)])
+    obs = torch.tensor(np.concatenate([starts, np.zeros((n, 2))], 1), dtype=torch.float32)
+    goal = torch.tensor(np.concatenate([goals, np.zeros((n, 2))], 1), dtype=torch.float32)
+    plan = agent.policy.module.plan(obs, goal)[..., 2:4].numpy()  # [n, rows, 2]
+    step = np.sqrt((np.diff(plan, axis=1) ** 2).sum(-1).mean() / 2)  # per axis
+    walks = starts[:, None] + np.cumsum(np.concatenate([np.zeros((n, 1, 2)), rng.normal(0, step, (n, plan.shape[1] - 1, 2))], 1), 1)
+    return plan, walks
+
+
+@pytest.mark.slow
+def test_a_trained_quick_model_plans_inside_the_maze_and_its_controller_beats_open_loop(umaze_name, tmp_path):
+    """The quick profile shortened to 6k steps, on the 30k-step umaze set: the plans' states lie in free cells far more
+    often than random walks with the plans' own step, and tracking them reaches the goal more often than executing
+    the plans' actions open loop (the pattern of the seed's rows, 114 against 44 on umaze)."""
+    from bench.experiments import maze2d
+    from bench.tasks.maze2d.mazes import get_maze
+
+    common = ["dataset.size=30000", 'eval.protocols=["single_goal"]', "eval.episodes=40"]
+    path = tmp_path / "diffuser.json"
+    opened = maze2d.run(maze2d.resolve("diffuser", "umaze", "quick", 0,
+                                       common + ["train.steps=6000", "train.eval_every=0"]), path, quiet=True)
+    assert opened["status"] == "ok", opened["failure"]
+    tracked = maze2d.run(maze2d.resolve("diffuser_controller", "umaze", "quick", 0,
+                                        common + [f"inputs.diffuser={path}"]), tmp_path / "ctrl.json", quiet=True)
+    assert tracked["status"] == "ok", tracked["failure"]
+    success_open, success_tracked = (r["metrics"]["single_goal"]["success"] for r in (opened, tracked))
+    assert success_tracked > success_open + 25, (success_tracked, success_open)
+
+    agent, _ = maze2d.load_agent(path)
+    maze = get_maze("umaze")
+    plan, walks = _plans_and_walks(agent, maze)
+    assert maze.free_fraction(plan) > maze.free_fraction(walks) + 0.1, (maze.free_fraction(plan), maze.free_fraction(walks))
+    assert maze.free_fraction(plan) > 0.9

@@ -35,6 +35,13 @@ def _agent_and_batch(profile: str, maze: str):
     return agent, TensorDict({"trajectories": windows}, batch_size=[batch]), cfg
 
 
+def _rows(loss) -> str:
+    """The plan's length in env steps and, with a stride, in U-Net rows."""
+    if loss.stride == 1:
+        return f"H={loss.horizon}"
+    return f"H={loss.horizon * loss.stride} as {loss.horizon} rows, stride {loss.stride}"
+
+
 def update_rows(quick: bool, peak: float) -> list[dict]:
     rows = []
     for profile in ("quick", "paper"):
@@ -47,7 +54,7 @@ def update_rows(quick: bool, peak: float) -> list[dict]:
             ms = median_ms(lambda: loop.update(agent, batch), reps=reps, warmup=1)
             achieved = gflop / (ms * 1e-3)
             rows.append({"name": f"Diffuser update, {profile} profile", "config":
-                         f"{maze}: H={agent.loss_module.horizon}, dim={cfg['model']['dim']}, "
+                         f"{maze}: {_rows(agent.loss_module)}, dim={cfg['model']['dim']}, "
                          f"batch={cfg['train']['batch_size']}",
                          "median_ms": ms, "rate": f"{1e3 / ms:,.1f} updates/s", "gflop_per_step": gflop,
                          "achieved_gflops": achieved, "of_fp32_peak": f"{achieved / peak:.0%}"})
@@ -68,7 +75,7 @@ def planning_rows(quick: bool) -> list[dict]:
 
             ms = median_ms(plan, reps=3, warmup=1)
             rows.append({"name": f"Diffuser plans, {profile} profile", "config":
-                         f"{maze}: H={loss.horizon}, {steps or loss.n_timesteps} "
+                         f"{maze}: {_rows(loss)}, {steps or loss.n_timesteps} "
                          f"{'DDIM' if steps else 'DDPM'} steps, {PLAN_BATCH} episodes batched",
                          "median_ms": ms, "rate": f"{PLAN_BATCH / ms * 1e3:,.2f} plans/s"})
     return rows
