@@ -502,9 +502,8 @@ def interpolate_rows(plan: torch.Tensor, stride: int) -> torch.Tensor:
     environment step (the identity for ``k = 1``)."""
     if stride == 1:
         return plan
-    frac = torch.arange(stride, dtype=plan.dtype, device=plan.device)[None, None, :, None] / stride
-    between = plan[:, :-1, None] + frac * (plan[:, 1:, None] - plan[:, :-1, None])
-    return torch.cat([between.flatten(1, 2), plan[:, -1:]], dim=1)
+    steps = (plan.shape[1] - 1) * stride + 1
+    return nn.functional.interpolate(plan.transpose(1, 2), size=steps, mode="linear", align_corners=True).transpose(1, 2)
 
 
 def open_loop_action(plan_act: torch.Tensor, t: int) -> torch.Tensor:

@@ -359,6 +359,7 @@ def test_stride_must_divide_the_horizon_and_sets_the_networks_rows():
     with pytest.raises(ValueError, match="model.stride: 5 does not divide model.horizon = 384"):
         D.build_loss(cfg, 4, 2, "cpu")
 
+
 def test_authors_segments_cut_at_discontinuities_and_when_leaving_the_goal():
     # a 1-d walk along x: 0 → 3 → back, goal at x = 3 (radius 0.5); a teleport after index 12
     x = torch.tensor([0, 1, 2, 3, 3, 2, 1, 0, 1, 2, 3, 2, 1, 7, 8], dtype=torch.float32)
@@ -606,7 +607,8 @@ def _plans_and_walks(agent, maze, n: int = 32):
     goal = torch.tensor(np.concatenate([goals, np.zeros((n, 2))], 1), dtype=torch.float32)
     plan = agent.policy.module.plan(obs, goal)[..., 2:4].numpy()  # [n, rows, 2]
     step = np.sqrt((np.diff(plan, axis=1) ** 2).sum(-1).mean() / 2)  # per axis
-    walks = starts[:, None] + np.cumsum(np.concatenate([np.zeros((n, 1, 2)), rng.normal(0, step, (n, plan.shape[1] - 1, 2))], 1), 1)
+    moves = np.concatenate([np.zeros((n, 1, 2)), rng.normal(0, step, (n, plan.shape[1] - 1, 2))], 1)
+    walks = starts[:, None] + np.cumsum(moves, 1)
     return plan, walks
 
 
@@ -632,5 +634,5 @@ def test_a_trained_quick_model_plans_inside_the_maze_and_its_controller_beats_op
     agent, _ = maze2d.load_agent(path)
     maze = get_maze("umaze")
     plan, walks = _plans_and_walks(agent, maze)
-    assert maze.free_fraction(plan) > maze.free_fraction(walks) + 0.1, (maze.free_fraction(plan), maze.free_fraction(walks))
-    assert maze.free_fraction(plan) > 0.9
+    in_plan, in_walks = maze.free_fraction(plan), maze.free_fraction(walks)
+    assert in_plan > in_walks + 0.1 and in_plan > 0.9, (in_plan, in_walks)
