@@ -80,7 +80,7 @@ def test_the_runner_plans_the_qrl_dependency_first(tmp_path):
     assert [s.algo for s in plan.specs] == ["qrl", "qrl", "mppi_qrl", "mppi_qrl"]
     qrl, dependent = plan.specs[0], plan.specs[2]
     assert dependent.cfg["needs"] == {"qrl": qrl.config_hash} and dependent.cfg["inputs"] == {"qrl": qrl.record_path}
-    assert [[s.algo for s in wave] for wave in runner.waves(plan.specs)] == [["qrl", "qrl"], ["mppi_qrl", "mppi_qrl"]]
+    assert [s.algo for s in runner.dependents_first(plan.specs)] == ["qrl", "qrl", "mppi_qrl", "mppi_qrl"]
     assert runner.unmet_needs(dependent, suites.current_schema()) == ["qrl/umaze/seed0 (missing)"]
     # where the dependency's record lies is not part of the run's identity; its config is
     moved = dict(dependent.cfg, inputs={"qrl": "elsewhere.json"})

@@ -58,7 +58,8 @@ def fake_resolve(algo, maze, profile, seed, overrides):
 
 
 def fake_score(algo: str, maze: str, seed: int, protocol: str, offset: float = 0.0) -> float:
-    base = {"gcbc": 50.0, "qrl": 120.0, "crl": 90.0, "msg": 70.0, "msg_her": 60.0}[algo]
+    base = {"gcbc": 50.0, "qrl": 120.0, "crl": 90.0, "msg": 70.0, "msg_her": 60.0, "mppi_qrl": 100.0,
+            "diffuser": 10.0, "diffuser_qrl": 12.0}[algo]
     return base + {"umaze": 0.0, "medium": 10.0, "large": 20.0}[maze] + 3.0 * seed + (
         5.0 if protocol == "multi_goal" else 0.0) + offset
 
@@ -390,6 +391,85 @@ def test_changed_config_supersedes_old_records(tmp_path):
     p = suites.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 0)
     assert len(list(p.parent.glob(p.name + ".superseded-*"))) == 1
     assert runner.main(args2, backend=FAKE, console=quiet()) == 0 and len(calls(tmp_path)) == 2
+
+
+@dataclasses.dataclass(eq=False)
+class _VirtualJob:
+    spec: runner.RunSpec
+    fn: object
+
+
+class VirtualClockExecutor(executors.Executor):
+    """Two workers on a virtual clock: a run of ``algo`` takes ``durations[algo]`` ticks, ``wait`` jumps to the next
+    finish, and the job itself (``execute`` with the fake job) runs when its run finishes."""
+
+    max_in_flight = 2
+
+    def __init__(self, durations: dict[str, int]):
+        self.durations, self.now, self.finish_at, self.log = durations, 0, {}, []
+
+    def submit(self, fn, specs):
+        handles = []
+        for spec in specs:
+            handle = _VirtualJob(spec, fn)
+            self.finish_at[id(handle)] = self.now + self.durations[spec.algo]
+            self.log.append((self.now, "start", spec.key))
+            handles.append(handle)
+        return handles
+
+    def wait(self, handles, timeout):
+        self.now = min(self.finish_at[id(h)] for h in handles)
+        return [h for h in handles if self.finish_at[id(h)] == self.now]
+
+    def result(self, handle):
+        self.log.append((self.now, "end", handle.spec.key))
+        return handle.fn(handle.spec)
+
+    def cancel(self, handles):
+        pass
+
+
+def _plan(tmp_path: Path, methods: str, seeds=(0,)):
+    suite = suites.load_suite(SUITE)
+    return runner.build_plan(suite, "smoke", list(seeds), suites.select_methods(suite, methods), ["umaze"],
+                             [f"fake.marker_dir={tmp_path}"], str(tmp_path / "results"), FAKE).specs
+
+
+def test_a_dependent_run_starts_when_its_dependency_ends_not_when_every_run_has(tmp_path):
+    """QRL (3 ticks) and GCBC (10 ticks) train side by side; MPPI with QRL value (needs QRL) takes the worker QRL
+    frees at tick 3 instead of waiting for GCBC: the sweep ends at tick 10, where rounds of runs would end at 13."""
+    specs = _plan(tmp_path, "gcbc,mppi_qrl")
+    assert [s.algo for s in specs] == ["gcbc", "qrl", "mppi_qrl"]
+    clock = VirtualClockExecutor({"gcbc": 10, "qrl": 3, "mppi_qrl": 3})
+    results = runner.run_specs(specs, clock)
+    assert clock.log[:3] == [(0, "start", "qrl/umaze/seed0"), (0, "start", "gcbc/umaze/seed0"),
+                             (3, "end", "qrl/umaze/seed0")]
+    assert (3, "start", "mppi_qrl/umaze/seed0") in clock.log and clock.now == 10
+    assert sorted(s.key for s, summary in results if summary["status"] == "ok") == [
+        "gcbc/umaze/seed0", "mppi_qrl/umaze/seed0", "qrl/umaze/seed0"]
+
+
+def test_a_run_whose_dependency_failed_is_not_run_and_neither_are_the_runs_after_it(tmp_path):
+    (tmp_path / "crash-qrl-umaze-0").touch()
+    specs = _plan(tmp_path, "gcbc,mppi_qrl,diffuser_qrl")
+    blocked = []
+    results = runner.run_specs(specs, VirtualClockExecutor({"gcbc": 5, "qrl": 3, "mppi_qrl": 3, "diffuser": 4,
+                                                            "diffuser_qrl": 2}),
+                               on_blocked=lambda spec, unmet: blocked.append((spec.key, unmet)))
+    assert sorted(blocked) == [("diffuser_qrl/umaze/seed0", ["qrl/umaze/seed0 (failed)"]),
+                               ("mppi_qrl/umaze/seed0", ["qrl/umaze/seed0 (failed)"])]
+    assert {s.key: summary["status"] for s, summary in results} == {
+        "qrl/umaze/seed0": "failed", "gcbc/umaze/seed0": "ok", "diffuser/umaze/seed0": "ok"}
+    assert "mppi_qrl/umaze/seed0" not in calls(tmp_path)
+
+
+def test_runs_that_others_wait_on_are_started_first(tmp_path):
+    specs = _plan(tmp_path, "gcbc,diffuser_controller,diffuser_qrl", seeds=(0, 1))
+    order = [s.key for s in runner.dependents_first(specs)]
+    assert order[:4] == ["qrl/umaze/seed0", "qrl/umaze/seed1", "diffuser/umaze/seed0", "diffuser/umaze/seed1"] or \
+        order[:4] == ["diffuser/umaze/seed0", "diffuser/umaze/seed1", "qrl/umaze/seed0", "qrl/umaze/seed1"]
+    assert order.index("diffuser/umaze/seed0") < order.index("gcbc/umaze/seed0")
+    assert [k for k in order if k.startswith("gcbc")] == ["gcbc/umaze/seed0", "gcbc/umaze/seed1"]
 
 
 def test_interrupt_halfway_then_resume_without_redoing_finished_runs(tmp_path):

@@ -288,17 +288,33 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
     return Plan(specs, missing)
 
 
-def waves(specs: list[RunSpec]) -> list[list[RunSpec]]:
-    """The specs in rounds: each round holds the runs whose dependencies are not run in this or a later round."""
-    left, rounds = list(specs), []
+def dependents_first(specs: list[RunSpec]) -> list[RunSpec]:
+    """``specs`` with the runs that others in ``specs`` wait on moved forward (most dependents first, stable), so
+    that the runs they unlock can fill a free worker while the independent runs still train."""
+    by_path = {s.record_path: s for s in specs}
+    waiting: dict[str, set] = {path: set() for path in by_path}
+
+    def mark(path: str, dependent: str, seen: tuple = ()) -> None:
+        if path not in by_path or path in seen:
+            return
+        waiting[path].add(dependent)
+        for dep_path, _ in by_path[path].needs.values():
+            mark(dep_path, dependent, seen + (path,))
+
+    for spec in specs:
+        for dep_path, _ in spec.needs.values():
+            mark(dep_path, spec.record_path)
+    return sorted(specs, key=lambda s: -len(waiting[s.record_path]))
+
+
+def check_acyclic(specs: list[RunSpec]) -> None:
+    left = list(specs)
     while left:
         pending = {s.record_path for s in left}
         ready = [s for s in left if not any(path in pending for path, _ in s.needs.values())]
         if not ready:
             raise RuntimeError(f"circular dependencies among {[s.key for s in left]}")
-        rounds.append(ready)
         left = [s for s in left if s not in ready]
-    return rounds
 
 
 def unmet_needs(spec: RunSpec, schema: int) -> list[str]:
@@ -354,24 +370,50 @@ class SweepResult:
 
 
 def run_specs(specs: list[RunSpec], executor: ex.Executor, ui: SweepUI | None = None,
-              on_result: Callable[[RunSpec, dict], None] | None = None, poll_s: float = 0.5) -> list[tuple]:
+              on_result: Callable[[RunSpec, dict], None] | None = None, poll_s: float = 0.5,
+              schema: int | None = None, on_blocked: Callable[[RunSpec, list[str]], None] | None = None
+              ) -> list[tuple]:
     """Run specs on ``executor`` (at most ``executor.max_in_flight`` at once); ``(spec, summary)`` per finished run.
 
-    A job that raises outside ``execute`` (its process died, the cluster lost it) gets a failed record written here,
-    unless the job managed to write one. KeyboardInterrupt propagates after cancelling everything in flight.
+    A run whose dependency (``spec.needs``) is among ``specs`` starts as soon as that dependency has finished, not
+    after every other run: a worker never idles while a run it could start waits for an unrelated one. When its turn
+    comes, a run whose dependency has no finished record of the planned config (it failed) is not run:
+    ``on_blocked(spec, unmet)``, and the runs that need it are not run either. A job that raises outside
+    ``execute`` (its process died, the cluster lost it) gets a failed record written here, unless the job managed to
+    write one. KeyboardInterrupt propagates after cancelling everything in flight.
     """
-    queue = list(specs)
+    check_acyclic(specs)
+    schema = current_schema() if schema is None else schema
+    queue = dependents_first(specs)
     in_flight: dict[Any, RunSpec] = {}
     results = []
 
+    def waits(spec: RunSpec) -> bool:
+        pending = {s.record_path for s in queue} | {s.record_path for s in in_flight.values()}
+        return any(path in pending for path, _ in spec.needs.values())
+
     def fill():
         limit = executor.max_in_flight
-        n = len(queue) if limit is None else max(0, limit - len(in_flight))
-        batch, queue[:] = queue[:n], queue[n:]
-        for spec, h in zip(batch, executor.submit(execute, batch)):
-            in_flight[h] = spec
-            if ui:
-                ui.started(spec)
+        while True:
+            room = len(queue) if limit is None else limit - len(in_flight)
+            startable = [s for s in queue if not waits(s)][:max(0, room)]
+            if not startable:
+                return
+            batch = []
+            for spec in startable:
+                queue.remove(spec)
+                unmet = unmet_needs(spec, schema) if spec.needs else []
+                if unmet:
+                    if on_blocked:
+                        on_blocked(spec, unmet)
+                    if ui:
+                        ui.done(spec, {"status": "not run", "reason": f"it needs {', '.join(unmet)}"})
+                else:
+                    batch.append(spec)
+            for spec, h in zip(batch, executor.submit(execute, batch) if batch else []):
+                in_flight[h] = spec
+                if ui:
+                    ui.started(spec)
 
     try:
         fill()
@@ -498,23 +540,17 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
         folder = Path(results_dir) / "scratch" / "submitit" / suite["name"]
         results = []
         try:
-            for wave in waves(todo):
-                ready = []
-                for spec in wave:
-                    unmet = unmet_needs(spec, schema)
-                    if unmet:  # no record: the next sweep tries again once the dependency is there
-                        res.blocked.append(spec.key)
-                        console.print(f"[red]{spec.key}: not run, it needs {', '.join(unmet)}")
-                    else:
-                        ready.append(spec)
-                if not ready:
-                    continue
-                executor_obj = ex.make_executor(executor, jobs=n_jobs, threads=n_threads, folder=folder,
-                                                ray_address=ray_address, timeout_min=timeout_min,
-                                                gpus_per_run=gpus_per_run, slurm_partition=slurm_partition)
-                console.print(f"executor: {executor_obj.describe()}")
-                with SweepUI(len(ready), console=console, enabled=progress) as ui:
-                    results += run_specs(ready, executor_obj, ui=ui, on_result=on_result)
+            def blocked(spec: RunSpec, unmet: list[str]) -> None:  # the next sweep tries again
+                res.blocked.append(spec.key)
+                console.print(f"[red]{spec.key}: not run, it needs {', '.join(unmet)}")
+
+            executor_obj = ex.make_executor(executor, jobs=n_jobs, threads=n_threads, folder=folder,
+                                            ray_address=ray_address, timeout_min=timeout_min,
+                                            gpus_per_run=gpus_per_run, slurm_partition=slurm_partition)
+            console.print(f"executor: {executor_obj.describe()}")
+            with SweepUI(len(todo), console=console, enabled=progress) as ui:
+                results += run_specs(todo, executor_obj, ui=ui, on_result=on_result, schema=schema,
+                                     on_blocked=blocked)
         except KeyboardInterrupt:
             res.interrupted = True
             done = sum(1 for s in todo if classify_record(s.record_path, s.config_hash, schema)[0] in ("ok", "failed"))
