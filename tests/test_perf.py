@@ -55,13 +55,25 @@ def test_threads_are_pinned_and_checked(monkeypatch, tmp_path):
         perf.main(Namespace(only=None, full=False, out=str(tmp_path / "p.md"), threads=0))
 
 
-def test_the_floor_group_splits_an_update_into_gemm_and_the_rest(monkeypatch):
+@pytest.mark.parametrize("algo, batch", [("gcbc", 512), ("diffuser", 16)])
+def test_the_floor_group_splits_an_update_into_gemm_and_the_rest(monkeypatch, algo, batch):
     from bench.perf import floor
 
-    monkeypatch.setattr(floor, "METHODS", ("gcbc",))
+    monkeypatch.setattr(floor, "METHODS", (algo,))
     (row,) = floor.rows(quick=True, peak=100.0)
-    assert row["name"] == "gcbc update (quick)" and row["gflop"] > 0
+    assert row["name"] == f"{algo} update (quick)" and row["gflop"] > 0 and row["batch"] == batch
     assert row["bound_ms"] == pytest.approx(row["gflop"] / 100.0 * 1e3)
     assert row["x_bound"] == pytest.approx(row["median_ms"] / row["bound_ms"])
     assert 0 < row["gemm_share"] <= 1 and row["gemm_ms"] + row["other_ms"] == pytest.approx(row["median_ms"])
     assert "aten::" in row["top_other_ops"]
+
+
+def test_the_compiled_group_times_eager_fused_and_compiled_forms_of_one_update(monkeypatch):
+    from bench.perf import compiled, floor
+
+    monkeypatch.setattr(floor, "METHODS", ("gcbc",))
+    (row,) = compiled.rows(quick=True)
+    assert row["name"] == "gcbc update (quick)" and row["first_step_s"] > 0
+    for form in ("fused_adam", "compiled"):
+        assert row[f"speedup_{form}"] == pytest.approx(row["eager_ms"] / row[f"{form}_ms"])
+    assert row["graph_breaks"] == 0 and row["first_break"] == ""  # GCBC's loss traces as one graph

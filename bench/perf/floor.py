@@ -2,7 +2,7 @@
 
 For every trained Maze2D method, the update of its ``quick`` profile exactly as a run builds it
 (``bench.experiments.maze2d.resolve``, the method's ``make_agent``, the goal sampler on synthetic transitions: the
-cost does not depend on the data), one torch thread:
+cost does not depend on the data; Diffuser: random trajectory windows of large's horizon), one torch thread:
 
 - ``median_ms``: one full update (forward, backward, optimizer steps, target updates), median over repeats;
 - ``gflop``: its matmul / convolution FLOPs (torch's formulas, ``MatmulFlops``);
@@ -26,20 +26,24 @@ import torch
 
 from bench.perf.common import MatmulFlops, median_ms, single_threaded, synthetic_transitions, gemm_peak_gflops
 
-METHODS = ("gcbc", "qrl", "crl", "msg", "msg_her")
+METHODS = ("gcbc", "qrl", "crl", "msg", "msg_her", "diffuser")
+DIFFUSER_MAZE = "large"  # its U-Net's cost grows with the plan's length: the longest horizon
 GEMM_OPS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::matmul", "aten::linear",
             "aten::convolution", "aten::_convolution", "aten::mkldnn_convolution", "aten::convolution_backward",
             "aten::_mkldnn_convolution"}
 
 
-def quick_update(algo: str, data=None):
-    """``(step, cfg)``: one full update of ``algo``'s quick profile on a batch from the real goal sampler."""
+def quick_agent(algo: str, data=None):
+    """``(agent, batch, cfg)``: ``algo``'s quick-profile agent and one batch from the real goal sampler."""
     import algos
-    from bench.core.loop import update
     from bench.experiments import maze2d
     from bench.tasks.maze2d.mazes import get_maze
     from bench.tasks.maze2d.replay import GoalConditionedSampler
 
+    if algo == "diffuser":  # trained on trajectory windows, not goal-conditioned transitions
+        from bench.perf.diffuser import _agent_and_batch
+
+        return _agent_and_batch("quick", DIFFUSER_MAZE)
     cfg = maze2d.resolve(algo, "umaze", "quick")
     module, _ = algos.get(algo)
     torch.manual_seed(0)
@@ -50,7 +54,14 @@ def quick_update(algo: str, data=None):
                                      success_radius=cfg["sampler"]["success_radius"])
     if getattr(agent, "on_step", None) and "bc_steps" in cfg.get("loss", {}):
         agent.on_step(cfg["loss"]["bc_steps"])  # MSG: time the (costlier) actor phase after behaviour cloning
-    batch = sampler.sample()
+    return agent, sampler.sample(), cfg
+
+
+def quick_update(algo: str, data=None):
+    """``(step, cfg)``: one full update of ``algo``'s quick profile (:func:`quick_agent`)."""
+    from bench.core.loop import update
+
+    agent, batch, cfg = quick_agent(algo, data)
     return (lambda: update(agent, batch)), cfg
 
 
