@@ -22,6 +22,28 @@ def test_same_seed_same_bytes_other_seed_other_data(tmp_path):
     assert c["flat_sha256"] != a["flat_sha256"]
 
 
+@pytest.mark.parametrize("maze_name", ["umaze", "large"])
+def test_the_stream_is_what_gymnasium_robotics_own_step_gives_for_its_actions(maze_name):
+    """generate_stream steps MuJoCo directly (envs.point_maze_step) and moves the goal itself; replayed through the
+    env's own ``step`` (which moves the goal on success), its actions give the same observations, goals and
+    successes bit for bit."""
+    from bench.tasks.maze2d.envs import make_env
+
+    maze, size, seed = get_maze(maze_name), 6000, 5
+    stream = datasets.generate_stream(maze, size, seed)
+    assert stream["reached"].sum() >= 5  # the goal moved on success several times
+    env = make_env(maze, continuing_task=True, reset_target=True).unwrapped
+    np.testing.assert_array_equal(env.reset(seed=seed)[0]["observation"], stream["observations"][0])
+    for t in range(size):
+        np.testing.assert_array_equal(env.goal, stream["goals"][t])
+        observation, _, _, _, info = env.step(stream["actions"][t])
+        np.testing.assert_array_equal(observation["observation"], stream["observations"][t + 1])
+        assert info["success"] == stream["reached"][t]
+        if stream["ends"][t] and not stream["reached"][t] and t < size - 1:  # the recipe's time-out: a new goal
+            env.goal = env.add_xy_position_noise(env.generate_target_goal())
+            env.update_target_site_pos()
+
+
 def test_recipe_statistics(umaze_data, umaze_name, datasets_root):
     data, maze = umaze_data, get_maze("umaze")
     manifest = datasets.read_manifest(umaze_name, datasets_root)

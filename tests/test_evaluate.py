@@ -80,3 +80,23 @@ def test_deterministic_policy_gets_deterministic_returns():
 class _Towards(torch.nn.Module):
     def forward(self, observation, goal):
         return (goal[:, :2] - observation[:, :2]).clamp(-1, 1)
+
+
+@pytest.mark.parametrize("maze_name", ["umaze", "large"])
+def test_the_batch_env_steps_its_sub_envs_exactly_as_their_own_step_does(maze_name):
+    """The batch env's direct MuJoCo step (``point_maze_step``) against gymnasium-robotics' ``env.step``, bit for bit,
+    on twin envs driven by the same out-of-range actions into the walls and at the velocity limit."""
+    from bench.tasks.maze2d.envs import make_env, point_maze_step
+
+    maze = get_maze(maze_name)
+    own, direct = (make_env(maze, continuing_task=True, reset_target=False).unwrapped for _ in range(2))
+    own.reset(seed=3)
+    direct.reset(seed=3)
+    rng = np.random.default_rng(0)
+    pushes = np.repeat(rng.uniform(-3.0, 3.0, size=(20, 2)), 40, axis=0)  # 40 steps each way: walls, top speed
+    top_speed = 0.0
+    for action in pushes:
+        observation = own.step(action)[0]["observation"]
+        np.testing.assert_array_equal(point_maze_step(direct, action), observation)
+        top_speed = max(top_speed, float(np.abs(observation[2:]).max()))
+    assert top_speed > 5.0  # the clip to ±5 (before each step) was exercised

@@ -32,7 +32,7 @@ from tensordict import TensorDict
 from bench.core import artifacts
 from bench.core.artifacts import ArtifactError
 from bench.tasks.maze2d import evaluate
-from bench.tasks.maze2d.envs import make_env
+from bench.tasks.maze2d.envs import make_env, point_maze_step
 from bench.tasks.maze2d.mazes import SUCCESS_RADIUS, Maze, WaypointController, get_maze
 
 NAMESPACE = "gcrl"
@@ -107,7 +107,6 @@ def generate_stream(maze: Maze, size: int, seed: int, progress=None) -> dict[str
     reached = np.zeros(size, dtype=bool)
     ends = np.zeros(size, dtype=bool)
     noise = rng.normal(0.0, ACTION_NOISE_STD, size=(size, 2))
-    step = env.step
     observations[0] = obs_dict["observation"]
     steps_on_goal = 0
     chunk = max(size // 200, 1)
@@ -116,11 +115,12 @@ def generate_stream(maze: Maze, size: int, seed: int, progress=None) -> dict[str
         action = controller(observations[t], goal)
         action += noise[t]
         np.clip(action, -1.0, 1.0, out=action)
-        obs_dict, _, _, _, info = step(action)
-        observations[t + 1] = obs_dict["observation"]
+        observations[t + 1] = point_maze_step(env, action)
+        success = np.linalg.norm(observations[t + 1, :2] - goal) <= SUCCESS_RADIUS  # env.step's info["success"]
+        env.update_goal(observations[t + 1, :2])  # on success it draws the next goal, as env.step does
         actions[t], goals[t] = action, goal
         steps_on_goal += 1
-        if info["success"]:  # the env has already drawn the next goal
+        if success:
             reached[t] = ends[t] = True
             steps_on_goal = 0
         elif steps_on_goal >= maze.horizon:

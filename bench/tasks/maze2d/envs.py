@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -32,6 +33,22 @@ def make_env(maze: Maze, **kwargs):
 
     gym.register_envs(gymnasium_robotics())
     return gym.make(maze.gym_id, **kwargs)
+
+
+def point_maze_step(env, action: np.ndarray) -> np.ndarray:
+    """``env.step(action)``'s observation for a continuing PointMazeEnv, by the same MuJoCo calls in the same order
+    as gymnasium-robotics' ``PointEnv.step`` (the velocity clipped to ±5 and forwarded, the action applied, one step,
+    ``frame_skip`` 1), in less than half of ``env.step``'s time. The reward, info and goal bookkeeping are left to
+    the caller: a goal that moves on success (``reset_target=True``) moves with ``env.update_goal(observation[:2])``
+    after this call. Bit-identical to ``env.step`` (tested)."""
+    point = env.point_env
+    model, data = point.model, point.data
+    np.clip(data.qvel, -5.0, 5.0, out=data.qvel)
+    mujoco.mj_forward(model, data)
+    data.ctrl[:] = np.clip(action, -1.0, 1.0)
+    mujoco.mj_step(model, data, nstep=point.frame_skip)
+    mujoco.mj_rnePostConstraint(model, data)
+    return np.concatenate([data.qpos, data.qvel])
 
 
 _POOL: dict[str, list] = {}  # idle sub-envs per maze name: building one compiles its MuJoCo model (~70 ms)
@@ -114,8 +131,7 @@ class PointMazeBatchEnv(EnvBase):
     def _step(self, tensordict):
         actions = np.clip(tensordict.get("action").detach().cpu().numpy().astype(np.float64), -1.0, 1.0)
         for index, env in enumerate(self._envs):
-            obs, _, _, _, _ = env.step(actions[index])
-            self._obs[index] = obs["observation"]
+            self._obs[index] = point_maze_step(env, actions[index])
         self._steps += 1
         success = np.linalg.norm(self._obs[:, :2] - self._goals, axis=-1) <= SUCCESS_RADIUS
         out = self._observation()
