@@ -68,6 +68,7 @@ def test_the_floor_group_splits_an_update_into_gemm_and_the_rest(monkeypatch, al
     assert "aten::" in row["top_other_ops"]
 
 
+@pytest.mark.slow  # a cold torch.compile: 20 s
 def test_the_compiled_group_times_eager_fused_and_compiled_forms_of_one_update(monkeypatch):
     from bench.perf import compiled, floor
 
