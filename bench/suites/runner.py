@@ -308,6 +308,7 @@ def dependents_first(specs: list[RunSpec]) -> list[RunSpec]:
 
 
 def check_acyclic(specs: list[RunSpec]) -> None:
+    """Refuses dependencies among ``specs`` that go round in a circle (no run of them could ever start)."""
     left = list(specs)
     while left:
         pending = {s.record_path for s in left}
@@ -388,15 +389,12 @@ def run_specs(specs: list[RunSpec], executor: ex.Executor, ui: SweepUI | None = 
     in_flight: dict[Any, RunSpec] = {}
     results = []
 
-    def waits(spec: RunSpec) -> bool:
-        pending = {s.record_path for s in queue} | {s.record_path for s in in_flight.values()}
-        return any(path in pending for path, _ in spec.needs.values())
-
     def fill():
         limit = executor.max_in_flight
         while True:
             room = len(queue) if limit is None else limit - len(in_flight)
-            startable = [s for s in queue if not waits(s)][:max(0, room)]
+            pending = {s.record_path for s in queue} | {s.record_path for s in in_flight.values()}
+            startable = [s for s in queue if not any(path in pending for path, _ in s.needs.values())][:max(0, room)]
             if not startable:
                 return
             batch = []
