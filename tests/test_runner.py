@@ -465,11 +465,12 @@ def test_a_run_whose_dependency_failed_is_not_run_and_neither_are_the_runs_after
 
 def test_runs_that_others_wait_on_are_started_first(tmp_path):
     specs = _plan(tmp_path, "gcbc,diffuser_controller,diffuser_qrl", seeds=(0, 1))
-    order = [s.key for s in runner.dependents_first(specs)]
-    assert order[:4] == ["qrl/umaze/seed0", "qrl/umaze/seed1", "diffuser/umaze/seed0", "diffuser/umaze/seed1"] or \
-        order[:4] == ["diffuser/umaze/seed0", "diffuser/umaze/seed1", "qrl/umaze/seed0", "qrl/umaze/seed1"]
-    assert order.index("diffuser/umaze/seed0") < order.index("gcbc/umaze/seed0")
-    assert [k for k in order if k.startswith("gcbc")] == ["gcbc/umaze/seed0", "gcbc/umaze/seed1"]
+    assert [s.algo for s in specs] == ["gcbc"] * 2 + ["diffuser"] * 2 + ["diffuser_controller"] * 2 + [
+        "qrl"] * 2 + ["diffuser_qrl"] * 2
+    # Diffuser unlocks two runs per seed, QRL one; the rest keep their planned order
+    assert [s.key for s in runner.dependents_first(specs)] == [
+        f"{algo}/umaze/seed{seed}" for algo in ("diffuser", "qrl", "gcbc", "diffuser_controller", "diffuser_qrl")
+        for seed in (0, 1)]
 
 
 def test_interrupt_halfway_then_resume_without_redoing_finished_runs(tmp_path):

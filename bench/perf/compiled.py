@@ -25,7 +25,7 @@ import time
 import torch
 
 from bench.perf import floor
-from bench.perf.common import single_threaded, synthetic_transitions
+from bench.perf.common import median_ms, single_threaded, synthetic_transitions
 
 
 def _fuse_adam(agent) -> None:
@@ -41,12 +41,6 @@ def _compiled(agent):
     forward = torch.compile(agent.loss_module.forward, dynamic=False)
     return Agent(loss_module=forward, optimizers=agent.optimizers, policy=agent.policy,
                  target_updaters=agent.target_updaters)
-
-
-def _timed_step(step) -> float:
-    start = time.perf_counter()
-    step()
-    return (time.perf_counter() - start) * 1e3
 
 
 def rows(quick: bool) -> list[dict]:
@@ -75,7 +69,9 @@ def _rows(quick: bool) -> list[dict]:
         compiled = _compiled(base)
         torch._dynamo.reset()
         counters.clear()
-        first_step_s = _timed_step(lambda: update(compiled, compiled_batch)) / 1e3
+        start = time.perf_counter()
+        update(compiled, compiled_batch)
+        first_step_s = time.perf_counter() - start
         breaks = counters["graph_break"]
         steps = {"eager": lambda: update(eager, batch), "fused": lambda: update(fused, fused_batch),
                  "compiled": lambda: update(compiled, compiled_batch)}
@@ -84,7 +80,7 @@ def _rows(quick: bool) -> list[dict]:
         medians = {name: [] for name in steps}
         for _ in range(rounds):  # interleaved: a noisy machine slows every variant alike
             for name, step in steps.items():
-                medians[name].append(statistics.median(_timed_step(step) for _ in range(reps)))
+                medians[name].append(median_ms(step, reps=reps, warmup=0))
         ms = {name: statistics.median(values) for name, values in medians.items()}
         saved = ms["eager"] - ms["compiled"]
         out.append({"name": f"{algo} update (quick)", "batch": cfg["train"]["batch_size"],

@@ -51,7 +51,7 @@ def point_maze_step(env, action: np.ndarray) -> np.ndarray:
     return np.concatenate([data.qpos, data.qvel])
 
 
-_POOL: dict[str, list] = {}  # idle sub-envs per maze name: building one compiles its MuJoCo model (~70 ms)
+_POOL: dict[str, list] = {}  # idle sub-envs per maze name: building one compiles its MuJoCo model (80–110 ms)
 
 
 def _acquire(maze: Maze, count: int) -> list:
@@ -129,9 +129,9 @@ class PointMazeBatchEnv(EnvBase):
         return out
 
     def _step(self, tensordict):
-        actions = np.clip(tensordict.get("action").detach().cpu().numpy().astype(np.float64), -1.0, 1.0)
+        actions = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
         for index, env in enumerate(self._envs):
-            self._obs[index] = point_maze_step(env, actions[index])
+            self._obs[index] = point_maze_step(env, actions[index])  # clips the action to [-1, 1]
         self._steps += 1
         success = np.linalg.norm(self._obs[:, :2] - self._goals, axis=-1) <= SUCCESS_RADIUS
         out = self._observation()
