@@ -42,8 +42,12 @@ def test_loop_learns_and_logs_interval_means():
 
 @pytest.mark.parametrize("killed_at, resumed_at", [(62, 50), (80, 75)])  # 75: inside a log interval
 def test_killed_run_resumes_exactly(tmp_path, killed_at, resumed_at):
+    def logged(name):  # every row of the CSV logger's loss file
+        return (tmp_path / name / "t" / "scalars" / "loss_mse.csv").read_text().splitlines()
+
     agent, sample, generator = make()
-    reference, _ = loop.train(agent, sample, 100, label="t", log_every=10, quiet=True)
+    reference, _ = loop.train(agent, sample, 100, label="t", log_every=10, quiet=True,
+                              logger=loop.make_logger("csv", "t", tmp_path / "reference"))
     expected = agent.loss_module.weight.detach().clone()
 
     agent, sample, generator = make()
@@ -54,14 +58,19 @@ def test_killed_run_resumes_exactly(tmp_path, killed_at, resumed_at):
             raise KeyboardInterrupt
     agent.on_step = kill
     with pytest.raises(KeyboardInterrupt):
-        loop.train(agent, sample, 100, label="t", log_every=10, checkpoint=checkpoint, quiet=True)
+        loop.train(agent, sample, 100, label="t", log_every=10, checkpoint=checkpoint, quiet=True,
+                   logger=loop.make_logger("csv", "t", tmp_path / "run"))
+    with open(tmp_path / "run" / "t" / "scalars" / "loss_mse.csv", "a") as handle:
+        handle.write(logged("run")[1] + "\n10")  # step 20 again (an older resume's replay), a row cut by the kill
 
     agent, sample, generator = make(seed=123)  # a new process: other initial weights and generator state
     checkpoint = loop.Checkpoint(tmp_path / "ckpt.pt", 25, "hash-a", generators=[generator])
-    curve, start = loop.train(agent, sample, 100, label="t", log_every=10, checkpoint=checkpoint, quiet=True)
+    curve, start = loop.train(agent, sample, 100, label="t", log_every=10, checkpoint=checkpoint, quiet=True,
+                              logger=loop.make_logger("csv", "t", tmp_path / "run"))
     assert start == resumed_at
     assert torch.equal(agent.loss_module.weight.detach(), expected)
     assert curve == reference
+    assert logged("run") == logged("reference")  # each step logged once, with the same value
 
 
 def test_checkpoint_of_another_config_is_not_resumed(tmp_path):

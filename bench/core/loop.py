@@ -11,7 +11,8 @@ keeps, once for everyone:
 - **evaluation**: ``evaluate(step)`` every ``eval_every`` steps, its point appended to the curve;
 - **checkpoints**: with a :class:`Checkpoint`, the agent, every random generator the run draws from and the curve
   are saved every ``checkpoint.every`` steps (one durable atomic write); a run started again with the same config
-  hash resumes exactly where the last checkpoint stood. A checkpoint that cannot be read is named, moved aside
+  hash resumes exactly where the last checkpoint stood, and a CSV logger's rows past that step (logged before the
+  interruption, logged again now) are dropped first. A checkpoint that cannot be read is named, moved aside
   (``*.damaged``) and the run starts from step 0.
 
 Seeding (:func:`seed_everything`) and the failure record (:func:`failure`) live here too, so every experiment
@@ -147,6 +148,27 @@ class Checkpoint:
         self.path.unlink(missing_ok=True)
 
 
+def drop_logged_after(logger, step: int) -> None:
+    """Keep only the rows at or before ``step`` in a CSV logger's scalar files, one row per step (the first written),
+    so that a run resumed from its checkpoint at ``step`` logs every step once. A line cut short by a kill goes too.
+    One durable write per file; other backends keep what they hold."""
+    from torchrl.record.loggers import CSVLogger
+
+    if not isinstance(logger, CSVLogger):
+        return
+    for path in sorted(Path(logger.experiment.log_dir, "scalars").rglob("*.csv")):
+        rows: dict[int, str] = {}
+        for line in path.read_text().splitlines():
+            logged_step, _, value = line.partition(",")
+            try:
+                float(value)
+                if int(logged_step) <= step:
+                    rows.setdefault(int(logged_step), line + "\n")
+            except ValueError:
+                continue
+        atomic_write(path, lambda handle: handle.writelines(rows.values()))
+
+
 def _log(logger, point: dict) -> None:
     if logger is not None:
         for key, value in point.items():
@@ -165,6 +187,8 @@ def train(agent, sample: Callable[[], object], steps: int, *, label: str, log_ev
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     start, curve, window = checkpoint.restore(agent) if checkpoint is not None else (0, [], {})
+    if start:
+        drop_logged_after(logger, start)
     if start and not quiet:
         print(f"{label}: resuming from the checkpoint at step {start} ({checkpoint.path})", file=sys.stderr)
     tag = {"phase": phase} if phase else {}
