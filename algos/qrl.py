@@ -543,6 +543,10 @@ class QRLLoss(LossModule):
         actor_losses, actor_metrics = self._actor_pass(s, s_next, a, g_future, latents, reproject_goals=False)
         return {**losses, **actor_losses}, {**metrics, **actor_metrics}
 
+    def distance(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """max_c d_c(s, g): the critics' distance between states, reduced over critics as the actor's objective is."""
+        return torch.stack([critic.distance(s, g) for critic in self.critics], -1).amax(-1)
+
     def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, ...]:
         keys = self.tensor_keys
         return (tensordict.get(keys.observation), tensordict.get(keys.next_observation),

@@ -97,6 +97,14 @@ def _cmd_rollouts(args) -> int:
     return 0
 
 
+def _cmd_probe(args) -> int:
+    from bench.experiments import maze2d
+
+    for record in args.record:
+        print(json.dumps(maze2d.probe_distance(record)))
+    return 0
+
+
 def _cmd_list(args) -> int:
     if args.keys:
         return _list_keys(args.keys, args.maze, args.profile)
@@ -216,6 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
     rollouts.add_argument("--episodes", type=int, default=4, help="episodes per protocol (default 4)")
     rollouts.add_argument("--out", help="PNG path (default: beside the record, <stem>.rollouts.png)")
     rollouts.set_defaults(func=_cmd_rollouts)
+
+    probe = sub.add_parser("probe", help="how a finished QRL run's critic orders the maze's cells: rank agreement with "
+                                         "the cell geodesic, greedy descent (no rollouts)")
+    probe.add_argument("--record", required=True, action="append", help="the run's record (repeatable)")
+    probe.set_defaults(func=_cmd_probe)
 
     listing = sub.add_parser("list", help="list suites, methods, mazes, tasks, protocols, profiles (or a method's keys)")
     listing.add_argument("--keys", metavar="METHOD", help="print every settable config key of METHOD with its type")

@@ -21,7 +21,7 @@ import algos
 from bench.core import artifacts, loop
 from bench.core.config import ConfigError, apply_override, check_profile, check_ranges, deep_merge
 from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, read_record, write_record
-from bench.tasks.maze2d import datasets, evaluate, pictures
+from bench.tasks.maze2d import critic_probe, datasets, evaluate, pictures
 from bench.tasks.maze2d.datasets import PROFILE_SIZES
 from bench.tasks.maze2d.mazes import MAZES, Maze, get_maze
 from bench.tasks.maze2d.replay import GoalConditionedSampler
@@ -462,6 +462,16 @@ def rescore(record_path: str | Path, protocols: list[str] | None = None, episode
     local_ref = datasets.read_manifest(name, cfg["dataset"]["root"])["reference_scores"]["local"]
     return evaluate_all(agent.policy, cfg, get_maze(cfg["maze"]), int(episodes or cfg["eval"]["episodes"]), local_ref,
                         torch.device(device))
+
+
+def probe_distance(record_path: str | Path) -> dict:
+    """``bench probe``: :func:`critic_probe.probe` of a finished run's kept critic (its ``loss_module.distance``)."""
+    agent, record = load_agent(record_path)
+    if not hasattr(agent.loss_module, "distance"):
+        raise ConfigError(f"--record {record_path}: method {record['algo']!r} has no learned state-to-goal distance "
+                          "(loss_module.distance); valid: a qrl run's record")
+    agent.loss_module.eval()
+    return {"record": str(record_path), **critic_probe.probe(agent.loss_module.distance, get_maze(record["maze"]))}
 
 
 # ------------------------------------------------------------------------------------------------ backend

@@ -105,7 +105,7 @@ def get_maze(name: str) -> Maze:
     return MAZES[name]
 
 
-_MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))
+MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))  # the four cell moves (row, column)
 
 
 @lru_cache(maxsize=None)
@@ -120,7 +120,7 @@ def cell_distances(maze: Maze) -> dict[tuple[int, int], np.ndarray]:
         queue = deque([source])
         while queue:
             i, j = queue.popleft()
-            for di, dj in _MOVES:
+            for di, dj in MOVES:
                 ni, nj = i + di, j + dj
                 if maze.grid[ni][nj] == 0 and dist[ni, nj] < 0:
                     dist[ni, nj] = dist[i, j] + 1
@@ -150,7 +150,7 @@ def q_iteration_policy(maze: Maze, goal_cell: tuple[int, int], sweeps: int = 50,
     values = np.zeros(free.shape)
     q = np.zeros(free.shape + (4,))
     for _ in range(sweeps):
-        for k, (di, dj) in enumerate(_MOVES):
+        for k, (di, dj) in enumerate(MOVES):
             target_i = np.clip(np.arange(maze.height)[:, None] + di, 0, maze.height - 1)
             target_j = np.clip(np.arange(maze.width)[None, :] + dj, 0, maze.width - 1)
             blocked = ~free[target_i, target_j]
@@ -161,7 +161,7 @@ def q_iteration_policy(maze: Maze, goal_cell: tuple[int, int], sweeps: int = 50,
         values = q.max(-1)
         values[goal_cell] = 0.0  # the goal is absorbing: entering it ends the task
     best = q.argmax(-1)
-    moves = np.array(_MOVES)[best]
+    moves = np.array(MOVES)[best]
     next_cell = np.stack(np.meshgrid(np.arange(maze.height), np.arange(maze.width), indexing="ij"), -1) + moves
     next_cell[goal_cell] = goal_cell
     return next_cell
