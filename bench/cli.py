@@ -100,8 +100,8 @@ def _cmd_rollouts(args) -> int:
 def _cmd_probe(args) -> int:
     from bench.experiments import maze2d
 
-    for record in args.record:
-        print(json.dumps(maze2d.probe_distance(record)))
+    for probe in maze2d.probe_distance(args.record):
+        print(json.dumps(probe))
     return 0
 
 

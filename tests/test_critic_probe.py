@@ -66,10 +66,13 @@ def test_bench_probe_reads_a_kept_qrl_critic(qrl_run, capsys):
     assert torch.equal(agent.loss_module.distance(states, states.flip(0)), by_critic.amax(-1))
 
 
-def test_bench_probe_refuses_a_method_without_a_distance_in_one_line(umaze_name, tmp_path, capsys):
+def test_bench_probe_refuses_a_record_without_a_distance_in_one_line_before_probing_any(qrl_run, tmp_path, capsys):
     path = tmp_path / "gcbc.json"
     cfg = maze2d.resolve("gcbc", "umaze", "smoke", 0, ["train.steps=20", "eval.episodes=2", "train.eval_every=0"])
     assert maze2d.run(cfg, path, quiet=True)["status"] == "ok"
-    assert main(["probe", "--record", str(path)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "'gcbc' has no learned state-to-goal distance" in err and "qrl" in err
+    for records, message in (([qrl_run, path], "method 'gcbc' has no learned state-to-goal distance; valid: a record "
+                                               "of qrl"),
+                             ([qrl_run, tmp_path / "missing.json"], "not a finished run's record")):
+        assert main(["probe", *(f"--record={r}" for r in records)]) == 2
+        out, err = capsys.readouterr()
+        assert out == "" and err.strip().count("\n") == 0 and message in err

@@ -464,14 +464,26 @@ def rescore(record_path: str | Path, protocols: list[str] | None = None, episode
                         torch.device(device))
 
 
-def probe_distance(record_path: str | Path) -> dict:
-    """``bench probe``: :func:`critic_probe.probe` of a finished run's kept critic (its ``loss_module.distance``)."""
-    agent, record = load_agent(record_path)
-    if not hasattr(agent.loss_module, "distance"):
-        raise ConfigError(f"--record {record_path}: method {record['algo']!r} has no learned state-to-goal distance "
-                          "(loss_module.distance); valid: a qrl run's record")
-    agent.loss_module.eval()
-    return {"record": str(record_path), **critic_probe.probe(agent.loss_module.distance, get_maze(record["maze"]))}
+PROBED_ALGOS = ("qrl",)  # methods whose loss module has ``distance(s, g)``, the learned state-to-goal distance
+
+
+def probe_distance(record_paths: Iterable[str | Path]) -> list[dict]:
+    """``bench probe``: :func:`critic_probe.probe` of each finished run's kept critic (``loss_module.distance``);
+    every record is checked before the first is probed."""
+    record_paths = list(record_paths)
+    for path in record_paths:
+        record = read_record(path)
+        if record is None or record.get("status") != "ok":
+            raise ConfigError(f"--record {path}: not a finished run's record")
+        if record["algo"] not in PROBED_ALGOS:
+            raise ConfigError(f"--record {path}: method {record['algo']!r} has no learned state-to-goal distance; "
+                              f"valid: a record of {', '.join(PROBED_ALGOS)}")
+    probes = []
+    for path in record_paths:
+        agent, record = load_agent(path)
+        agent.loss_module.eval()
+        probes.append({"record": str(path), **critic_probe.probe(agent.loss_module.distance, get_maze(record["maze"]))})
+    return probes
 
 
 # ------------------------------------------------------------------------------------------------ backend
