@@ -182,12 +182,10 @@ class QuasimetricContrastiveCritic(nn.Module):
         """``f`` for broadcastable batches of (s, a) and g."""
         return -self.iqe(self.sa_encoder(torch.cat([observation, action], -1)), self.g_encoder(goal))
 
-    def logits(self, observation, action, goal, rows: int = 64):
-        """L[i, j] = f(s_i, a_i, g_j) → ``[1, B, B]``, ``rows`` sources at a time (the B × B IQE's temporaries stay
-        in cache: 2.8× faster at B = 256 on one CPU thread)."""
+    def logits(self, observation, action, goal):
+        """L[i, j] = f(s_i, a_i, g_j) → ``[1, B, B]`` (the B × B IQE sorts each source's starts once)."""
         sa = self.sa_encoder(torch.cat([observation, action], -1))
-        g = self.g_encoder(goal)[None]
-        return -torch.cat([self.iqe(sa[i:i + rows, None], g) for i in range(0, len(sa), rows)]).unsqueeze(0)
+        return -self.iqe.pairwise(sa, self.g_encoder(goal)).unsqueeze(0)
 
 
 class ContrastiveRLLoss(LossModule):
@@ -352,8 +350,9 @@ class ContrastiveValueReadout:
         eye = torch.eye(self.num_actions, dtype=s.dtype, device=s.device)
         s_a, a = s[:, None, :].expand(-1, self.num_actions, -1), eye.expand(P, -1, -1)
         if isinstance(critic, QuasimetricContrastiveCritic):
-            sa = critic.sa_encoder(torch.cat([s_a, a], -1))  # [P, A, D]
-            return critic.iqe(sa[:, None, :, :], critic.g_encoder(g)[None, :, None, :])  # [P, Q, A]
+            sa = critic.sa_encoder(torch.cat([s_a, a], -1)).reshape(P * self.num_actions, -1)
+            d = critic.iqe.pairwise(sa, critic.g_encoder(g))  # [P·A, Q]
+            return d.reshape(P, self.num_actions, -1).transpose(1, 2)  # [P, Q, A]
         phi = critic.phi(s_a.reshape(P * self.num_actions, -1), a.reshape(P * self.num_actions, -1))  # [K, P·A, d]
         f = torch.einsum("kpd,kqd->kpq", phi, critic.psi(g)).amin(0)  # the pessimistic critic, as the actor reads it
         return -f.reshape(P, self.num_actions, -1).transpose(1, 2)

@@ -92,6 +92,10 @@ class MLPCostCritic(nn.Module):
         """``s`` and ``g`` of broadcastable leading shapes (``[P, 1, F]`` and ``[1, Q, F]`` give all pairs)."""
         return self.rest(self.state_in(s) + self.goal_in(g))
 
+    def pairwise(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """``C(s_i, ·, g_j)`` ``[P, Q, 3]`` for every state ``s`` ``[P, F]`` and goal ``g`` ``[Q, F]``."""
+        return self(s[:, None, :], g[None, :, :])
+
 
 class QuasimetricCostCritic(nn.Module):
     """``C(s, a, g) = IQE(h(z_s + T([z_s, onehot a])), h(z_g))`` for every action a → ``[..., 3]``."""
@@ -110,6 +114,16 @@ class QuasimetricCostCritic(nn.Module):
         z_a = z.unsqueeze(-2).expand(*z.shape[:-1], ACTIONS, z.shape[-1])
         z_next = z_a + self.step(torch.cat([z_a, eye.expand(*z.shape[:-1], ACTIONS, ACTIONS)], -1))
         return self.iqe(self.projector(z_next), self.projector(self.encoder(g)).unsqueeze(-2))
+
+    def pairwise(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """``C(s_i, ·, g_j)`` ``[P, Q, 3]`` for every state ``s`` ``[P, F]`` and goal ``g`` ``[Q, F]``: each
+        (state, action)'s IQE starts are sorted once for all Q goals."""
+        z = self.encoder(s)
+        eye = torch.eye(ACTIONS, dtype=z.dtype, device=z.device)
+        z_a = z.unsqueeze(-2).expand(-1, ACTIONS, -1)
+        after = self.projector(z_a + self.step(torch.cat([z_a, eye.expand(len(z), -1, -1)], -1)))  # [P, 3, K·D]
+        d = self.iqe.pairwise(after.reshape(len(z) * ACTIONS, -1), self.projector(self.encoder(g)))  # [P·3, Q]
+        return d.reshape(len(z), ACTIONS, -1).transpose(1, 2)
 
 
 class GoalConditionedQLoss(LossModule):
@@ -141,8 +155,16 @@ class GoalConditionedQLoss(LossModule):
 
     def distance(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         """The steps ``d(s, ·, g)`` implied by ``C`` (``[..., 3]``), the quantity compared with V*."""
+        return self.steps(self.cost(s, g))
+
+    def pairwise_distance(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """``d(s_i, ·, g_j)`` ``[P, Q, 3]`` for every state ``s`` ``[P, F]`` and goal ``g`` ``[Q, F]``."""
+        return self.steps(self.critic_network.pairwise(s, g))
+
+    def steps(self, cost: torch.Tensor) -> torch.Tensor:
+        """``C = (1 − γ^d) / (1 − γ)`` solved for ``d``."""
         ceiling = 1.0 / (1.0 - self.gamma)
-        c = self.cost(s, g).clamp(0.0, ceiling * (1 - 1e-6))
+        c = cost.clamp(0.0, ceiling * (1 - 1e-6))
         return torch.log1p(-(1.0 - self.gamma) * c) / torch.log(torch.tensor(self.gamma))
 
     def forward(self, td: TensorDictBase) -> TensorDict:
@@ -213,7 +235,7 @@ class CostReadout:
 
     def distances(self, s: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(min_a d, d(s, a, g))`` for every state × goal: ``[P, Q]``, ``[P, Q, 3]``."""
-        per_action = self.loss.distance(s[:, None, :], g[None, :, :])
+        per_action = self.loss.pairwise_distance(s, g)
         return per_action.min(-1).values, per_action
 
 

@@ -307,6 +307,23 @@ def iqe_components_shared(x: torch.Tensor, ys: Sequence[torch.Tensor], dim_per_c
     return list(interval_union_length(xr, yr).reshape(len(ys), N, K).unbind(0))
 
 
+def iqe_components_pairwise(x: torch.Tensor, y: torch.Tensor, dim_per_component: int,
+                            max_elements: int = 1 << 22) -> torch.Tensor:
+    """``d_k(x_i, y_j)`` for every source ``x`` ``[N, K·D]`` and target ``y`` ``[M, K·D]`` → ``[N, M, K]``: each
+    source's starts are sorted once for all M targets (the broadcast form sorts them M times); sources go in chunks
+    of at most ``max_elements`` expanded target values, so memory stays bounded for large N × M."""
+    N, M, D = x.shape[0], y.shape[0], dim_per_component
+    K = x.shape[-1] // D
+    xr, yr = _wide(x).reshape(N, K, D), _wide(y).reshape(1, M, K, D)
+    rows = max(1, max_elements // max(1, M * K * D))
+    out = []
+    for i in range(0, N, rows):
+        n = min(rows, N - i)
+        ends = yr.expand(n, M, K, D).transpose(0, 1).reshape(M, n * K, D)  # [target, (source, component), D]
+        out.append(interval_union_length(xr[i:i + n].reshape(n * K, D), ends).reshape(M, n, K).transpose(0, 1))
+    return torch.cat(out)
+
+
 class IQE(nn.Module):
     r"""IQE-maxmean head: ``d = α·max_k d_k + (1−α)·mean_k d_k``, ``α = sigmoid(α_raw)``, ``α_raw⁽⁰⁾ = −1``.
 
@@ -334,6 +351,11 @@ class IQE(nn.Module):
     def forward(self, x: torch.Tensor, y: torch.Tensor, raw_alpha: torch.Tensor | None = None) -> torch.Tensor:
         """d(x, y) for broadcastable ``[..., K·D]`` inputs; ``raw_alpha`` overrides α_raw (e.g. a detached copy)."""
         return self.reduce(iqe_components(x, y, self.dim_per_component), raw_alpha)
+
+    def pairwise(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``d(x_i, y_j)`` ``[N, M]`` for ``x`` ``[N, K·D]`` and ``y`` ``[M, K·D]`` (one sort per source); equal to
+        ``self(x[:, None], y[None])``."""
+        return self.reduce(iqe_components_pairwise(x, y, self.dim_per_component))
 
     def from_source(self, x: torch.Tensor, ys: Sequence[torch.Tensor]) -> list[torch.Tensor]:
         """``[d(x, y) for y in ys]`` sharing one sort of ``x``'s interval starts."""
@@ -827,7 +849,8 @@ class QRLValueReadout:
         self.loss, self.num_actions = loss, num_actions
 
     def state_distance(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        return self.loss.distance(s[:, None, :], g[None, :, :])
+        latent = [(critic.projector(critic.encoder(s)), critic.projector(critic.encoder(g))) for critic in self.loss.critics]
+        return torch.stack([critic.iqe.pairwise(x, y) for critic, (x, y) in zip(self.loss.critics, latent)], -1).amax(-1)
 
     def action_distance(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         eye = torch.eye(self.num_actions, dtype=s.dtype, device=s.device)
@@ -836,8 +859,8 @@ class QRLValueReadout:
             z = critic.encoder(s)  # [P, L]
             z_a = z[:, None, :].expand(-1, self.num_actions, -1)  # [P, A, L]
             after = critic.projector(critic.predict_next(z_a, eye.expand(len(s), -1, -1)))  # [P, A, D]
-            goal = critic.projector(critic.encoder(g))  # [Q, D]
-            out.append(critic.iqe(after[:, None, :, :], goal[None, :, None, :]))  # [P, Q, A]
+            d = critic.iqe.pairwise(after.reshape(-1, after.shape[-1]), critic.projector(critic.encoder(g)))
+            out.append(d.reshape(len(s), self.num_actions, -1).transpose(1, 2))  # [P, Q, A]
         return torch.stack(out, -1).amax(-1)
 
 

@@ -79,6 +79,24 @@ def test_iqe_shared_source_equals_separate_calls_and_broadcasting():
     assert pd.shape == (6, 6, 3)
 
 
+@pytest.mark.parametrize("iqe_impl", ["native", "torch"])
+def test_iqe_pairwise_equals_broadcasting_in_values_and_gradients(iqe_impl, monkeypatch):
+    monkeypatch.setenv("GCRL_IQE_KERNEL", iqe_impl)
+    g = torch.Generator().manual_seed(3)
+    iqe = qrl.IQE(3, 16)
+    x, y = torch.randn(7, 48, generator=g, requires_grad=True), torch.randn(5, 48, generator=g, requires_grad=True)
+    weights = torch.randn(7, 5, generator=g)
+    for max_elements in (1 << 22, 48 * 5 * 2):  # one chunk; two sources per chunk (the last one short)
+        pairwise = qrl.IQE.reduce(iqe, qrl.iqe_components_pairwise(x, y, 16, max_elements=max_elements))
+        broadcast = iqe(x[:, None], y[None])
+        torch.testing.assert_close(pairwise, broadcast, rtol=0, atol=0)
+        grads = torch.autograd.grad((pairwise * weights).sum(), (x, y))
+        expected = torch.autograd.grad((broadcast * weights).sum(), (x, y))
+        for got, want in zip(grads, expected):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert iqe.pairwise(x, y).shape == (7, 5)
+
+
 def test_iqe_custom_backward_passes_gradcheck():
     g = torch.Generator().manual_seed(3)
     x = torch.randn(7, 16, dtype=torch.float64, generator=g, requires_grad=True)

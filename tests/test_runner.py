@@ -475,6 +475,19 @@ def test_runs_that_others_wait_on_are_started_first(tmp_path):
         for seed in (0, 1)]
 
 
+def test_heavier_runs_start_first_among_equals_and_a_bad_weight_is_refused(tmp_path):
+    specs = _plan(tmp_path, "gcbc,diffuser_controller,diffuser_qrl", seeds=(0,))
+    weights = {"gcbc": 3.0, "qrl": 5.0, "diffuser_controller": 2.0}
+    specs = [dataclasses.replace(s, weight=weights.get(s.algo, 1.0)) for s in specs]
+    # dependency rank first (diffuser unlocks two runs, qrl one), then weight: gcbc before diffuser_controller
+    assert [s.algo for s in runner.dependents_first(specs)] == [
+        "diffuser", "qrl", "gcbc", "diffuser_controller", "diffuser_qrl"]
+    for bad in (0, -1, "heavy", True):
+        with pytest.raises(runner.UsageError, match="schedule_weight"):
+            runner.schedule_weight({"algo": "gcbc", "display": "GCBC", "schedule_weight": bad})
+    assert runner.schedule_weight({"display": "GCBC"}) == 1.0
+
+
 def test_interrupt_halfway_then_resume_without_redoing_finished_runs(tmp_path):
     args = sweep_args(tmp_path, "--methods", "gcbc,qrl", "--mazes", "umaze,medium", "--seeds", "2", "--jobs", "2",
                       "--set", "fake.sleep=0.3")

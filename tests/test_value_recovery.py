@@ -176,6 +176,24 @@ def test_measures_of_the_exact_value_are_perfect_and_of_its_negation_are_not(mdp
     assert mc_eval.hilltop_measures(_ExactReadout(mdp, -1.0), mdp)[0]["success"] == 0.0
 
 
+@pytest.mark.parametrize("method", ["mc_qrl", "mc_qlearning", "mc_qlearning_quasimetric", "mc_crl",
+                                    "mc_crl_quasimetric"])
+def test_every_readout_equals_the_critic_read_pair_by_pair(method):
+    """The readouts' all-pairs forms (one IQE sort per source) against the critic evaluated on each pair."""
+    from bench.experiments import value_recovery
+    torch.manual_seed(0)
+    module, profiles, make_agent, _ = value_recovery.METHODS[method]
+    agent = make_agent(getattr(module, profiles)["smoke"], 2, 3, "cpu")
+    readout = value_recovery.readout(method, agent)
+    s, g = torch.rand(6, 2) * 2 - 1, torch.rand(4, 2) * 2 - 1
+    state, action = readout.distances(s, g)
+    assert state.shape == (6, 4) and action.shape == (6, 4, 3)
+    for i, j in itertools.product(range(6), range(4)):
+        one_state, one_action = readout.distances(s[i:i + 1], g[j:j + 1])
+        torch.testing.assert_close(state[i, j], one_state[0, 0])
+        torch.testing.assert_close(action[i, j], one_action[0, 0])
+
+
 def test_affine_fit_recovers_a_scaled_distance():
     truth = np.arange(1.0, 50.0)
     rmse, r2 = mc_eval.affine_fit(3.0 * truth + 7.0, truth)

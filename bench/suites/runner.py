@@ -72,6 +72,7 @@ class RunSpec:
     sys_path: list[str] = dataclasses.field(default_factory=lambda: [ex.REPO_ROOT])
     runner_meta: dict = dataclasses.field(default_factory=dict)
     needs: dict = dataclasses.field(default_factory=dict)  # {algo: (record_path, config_hash)} it runs on
+    weight: float = 1.0  # the method's relative run time (the suite's "schedule_weight"): heavier runs start first
 
     @property
     def key(self) -> str:
@@ -297,15 +298,24 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
                     record_path=str(record_path(results_dir, suite["name"], algo, maze, profile, seed)),
                     threads=threads, job=backend.job,
                     runner_meta=dict(meta),
-                    needs=needs)
+                    needs=needs, weight=schedule_weight(method))
                 planned[(algo, maze, seed)] = spec
                 specs.append(spec)
     return Plan(specs, missing)
 
 
+def schedule_weight(method: dict) -> float:
+    weight = method.get("schedule_weight", 1.0)
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight > 0:
+        raise UsageError(f"method {method.get('algo') or method['display']}: schedule_weight={weight!r}; valid: a "
+                         "positive number (the method's run time relative to the suite's others)")
+    return float(weight)
+
+
 def dependents_first(specs: list[RunSpec]) -> list[RunSpec]:
-    """``specs`` with the runs that others in ``specs`` wait on moved forward (most dependents first, stable), so
-    that the runs they unlock can fill a free worker while the independent runs still train."""
+    """``specs`` with the runs that others in ``specs`` wait on moved forward (most dependents first), so that the
+    runs they unlock can fill a free worker while the independent runs still train; among equals the heaviest
+    (``weight``) first, so that the sweep does not end on one long run while the other workers idle (stable)."""
     by_path = {s.record_path: s for s in specs}
     waiting: dict[str, set] = {path: set() for path in by_path}
 
@@ -319,7 +329,7 @@ def dependents_first(specs: list[RunSpec]) -> list[RunSpec]:
     for spec in specs:
         for dep_path, _ in spec.needs.values():
             mark(dep_path, spec.record_path)
-    return sorted(specs, key=lambda s: -len(waiting[s.record_path]))
+    return sorted(specs, key=lambda s: (-len(waiting[s.record_path]), -s.weight))
 
 
 def check_acyclic(specs: list[RunSpec]) -> None:
