@@ -15,7 +15,7 @@ FRESH ?=
 TEST_WORKERS ?= 2
 REPORT_SUITES ?= qrl_maze2d vip_offline_rl plan2vec_navigation value_recovery
 
-.PHONY: venv data bench bench-vip bench-nav bench-theory report perf test test-slow clean-results
+.PHONY: venv data bench bench-vip bench-nav bench-theory report perf gpu-check test test-slow clean-results
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -58,6 +58,13 @@ report: venv
 
 perf: venv
 	$(BIN)/python -m bench perf
+
+# The prepared device check (one GPU, under 10 min): every paper update timed against the GPU's GEMM rate, CPU vs
+# CUDA losses and gradients, one short paper run per Maze2D method -> results/perf-gpu.md. GPU_DEVICE=cpu: dry mode.
+GPU_DEVICE ?= cuda
+GPU_RUNS ?= 200
+gpu-check: venv
+	$(BIN)/python -m bench.perf.gpu_check --device $(GPU_DEVICE) --runs $(GPU_RUNS) --out results/perf-gpu.md
 
 test: venv
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=15

@@ -673,6 +673,7 @@ def test_learned_distance_tracks_maze_geodesic(umaze_data):
     assert rho >= 0.85, rho  # measured 0.899 (seed 0, 800 steps, 30k-step umaze)
 
 
+@pytest.mark.slow  # a learning check: 2,000 updates and 200 episodes, minutes on a busy 2-core machine
 def test_qrl_smoke_run_beats_random(umaze_name, tmp_path: Path):
     """A shortened quick-profile run on the session's umaze dataset beats the untrained (centred) policy and the
     uniform-random one on multi-goal. Measured (2026-12-15, 2,000 steps, 100 episodes): 65.1 ± 9.0 (seed 0; 1,500

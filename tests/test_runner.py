@@ -656,6 +656,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow  # starting Ray twice (here and in the real-job test) costs a minute; the real job covers it
 def test_ray_executor_runs_the_fake_job(tmp_path, local_ray):
     (tmp_path / "crash-gcbc-medium-0").touch()
     args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "1", "--executor", "ray")

@@ -176,11 +176,7 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     agent = module.make_agent(cfg, obs_dim, obs_dim, act_dim, device)
     attach_needed(agent, cfg, module)
     train = cfg["train"]
-    if hasattr(module, "make_sampler"):  # a method that learns from something else than goal-conditioned transitions
-        sampler = module.make_sampler(cfg, agent, data, maze, device)
-    else:
-        sampler = GoalConditionedSampler(data, resolve_goal_specs(cfg, maze), train["batch_size"], seed=cfg["seed"],
-                                         success_radius=cfg["sampler"]["success_radius"], device=device)
+    sampler = make_sampler(cfg, module, agent, data, maze, device)
     del data
 
     checkpoint = loop.Checkpoint(work_dir / "checkpoint.pt", int(train.get("checkpoint_every", 0)), cfg_hash,
@@ -229,6 +225,14 @@ def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     return record
 
 
+def make_sampler(cfg: dict, module, agent, data, maze: Maze, device):
+    """The batches ``agent`` trains on: goal-conditioned transitions, or the method's own (``make_sampler``)."""
+    if hasattr(module, "make_sampler"):  # a method that learns from something else than goal-conditioned transitions
+        return module.make_sampler(cfg, agent, data, maze, device)
+    return GoalConditionedSampler(data, resolve_goal_specs(cfg, maze), cfg["train"]["batch_size"], seed=cfg["seed"],
+                                  success_radius=cfg["sampler"]["success_radius"], device=device)
+
+
 class PhaseTimes:
     """Where a run's wall time goes, kept in its record as ``timing`` (seconds of this sitting: a resumed run counts
     from its restart): ``setup_s`` (data, agent, sampler), ``sample_s`` (drawing batches), ``update_s`` (the rest of
@@ -258,10 +262,11 @@ class PhaseTimes:
 
 
 # ------------------------------------------------------------------------------------------------ planners
-def planner_policy(cfg: dict, module, maze: Maze):
+def planner_policy(cfg: dict, module, maze: Maze, needed: dict | None = None):
     """A planner method (``PLANNER = True`` in its module) as a policy: its model and cost built here from the
     task (``planner.model`` = ``simulator``: the ground-truth MuJoCo dynamics; ``planner.cost`` by name), the
-    planner itself from the method's ``make_planner``."""
+    planner itself from the method's ``make_planner``. ``needed``: agents already in hand by name (else each is
+    loaded from its run's record, :func:`needed_agent`)."""
     from tensordict.nn import TensorDictModule
 
     from bench.tasks.maze2d import simulator
@@ -272,7 +277,7 @@ def planner_policy(cfg: dict, module, maze: Maze):
         sim = simulator.PointMazeSimulator(maze)
         model, cost = sim.model_fn, simulator.make_cost(p["cost"], maze)
     elif p["model"] == "qrl":
-        value = module.QRLValue(needed_agent(cfg, "qrl").loss_module)
+        value = module.QRLValue(((needed or {}).get("qrl") or needed_agent(cfg, "qrl")).loss_module)
         if p["cost"] != "qrl":
             raise ConfigError(f"planner.cost={p['cost']}: a QRL-model planner plans with its quasimetric; valid: qrl")
         model, cost = value.model, value.cost
@@ -282,21 +287,26 @@ def planner_policy(cfg: dict, module, maze: Maze):
     return TensorDictModule(simulator.PlannerPolicy(planner), in_keys=["observation", "goal"], out_keys=["action"])
 
 
-def acting_agent(cfg: dict, module, device="cpu"):
+def acting_agent(cfg: dict, module, device="cpu", needed: dict | None = None):
     """The agent of a method that acts with another run's trained model (``acts_with``: Diffuser's controller and
     QRL-guided variants act with the ``diffuser`` run's U-Net): this method's agent (its own ``planner`` section)
     with that run's kept weights loaded, then what else it needs attached (the QRL guide). The model sections must
-    be the other run's; a difference is refused, naming the key."""
-    base_name = cfg["acts_with"]
-    base = needed_agent(cfg, base_name)
-    base_record = read_record(cfg["inputs"][base_name])
+    be the other run's; a difference is refused, naming the key. ``needed``: agents already in hand by name, with
+    ``(agent, config, dims)`` for the one acted with (else each is loaded from its run's record)."""
+    base_name, given = cfg["acts_with"], dict(needed or {})
+    if base_name in given:
+        base, base_config, dims = given[base_name]
+    else:
+        base, base_record = needed_agent(cfg, base_name), read_record(cfg["inputs"][base_name])
+        base_config, dims = base_record["config"], base_record["weights"]["dims"]
     for section in ("model", "loss"):
-        if base_record["config"].get(section) != cfg.get(section):
+        if base_config.get(section) != cfg.get(section):
             raise ConfigError(f"{section}: {cfg['algo']} acts with the {base_name} run's model, whose {section} "
-                              f"section is {base_record['config'].get(section)}, not {cfg.get(section)}")
-    agent = module.make_agent(cfg, *base_record["weights"]["dims"], torch.device(device))
+                              f"section is {base_config.get(section)}, not {cfg.get(section)}")
+    agent = module.make_agent(cfg, *dims, torch.device(device))
     agent.loss_module.load_state_dict(base.loss_module.state_dict())
-    needed = {dep: (base if dep == base_name else needed_agent(cfg, dep)) for dep in cfg.get("needs") or {}}
+    needed = {dep: (base if dep == base_name else given.get(dep) or needed_agent(cfg, dep))
+              for dep in dict.fromkeys([*(cfg.get("needs") or {}), *given])}
     if hasattr(module, "attach"):
         module.attach(agent, cfg, needed)
     return agent

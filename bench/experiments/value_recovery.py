@@ -143,6 +143,23 @@ def readout(method: str, agent):
     return METHODS[method][0].value_readout(agent, ACTIONS)
 
 
+def agent_and_batches(cfg: dict, flat, mdp: DiscreteMountainCar, generator: torch.Generator, device):
+    """``(agent, sample)``: the method's value-only agent and a callable drawing its training batches."""
+    _, _, maker, action_key = METHODS[cfg["algo"]]
+    features = cfg["state_features"]
+    agent = maker(cfg, mdp.features(features).shape[1], ACTIONS, device)
+    sampler = GoalSampler(flat, mdp, cfg["sampler"]["goals"], int(cfg["train"]["batch_size"]), generator, device,
+                          features)
+
+    def sample():
+        batch = sampler.sample()
+        if action_key != "action":  # a method whose networks read the action one-hot
+            batch.set("action", batch.get(action_key))
+        return batch
+
+    return agent, sample
+
+
 def run(cfg: dict, record_path, quiet: bool = True) -> dict:
     """Train, measure, write the record (atomically) and return it; a failure is a returned failed record."""
     torch.set_num_threads(int(cfg["threads"]))
@@ -160,19 +177,8 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
         phase = "train"
         loop.seed_everything(int(cfg["seed"]))
         generator = torch.Generator().manual_seed(int(cfg["seed"]) * 1000 + 7)
-        _, _, maker, action_key = METHODS[cfg["algo"]]
         features = cfg["state_features"]
-        obs_dim = mdp.features(features).shape[1]
-        agent = maker(cfg, obs_dim, ACTIONS, device)
-        sampler = GoalSampler(flat, mdp, cfg["sampler"]["goals"], int(cfg["train"]["batch_size"]), generator, device,
-                              features)
-
-        def sample():
-            batch = sampler.sample()
-            if action_key != "action":
-                batch.set("action", batch.get(action_key))
-            return batch
-
+        agent, sample = agent_and_batches(cfg, flat, mdp, generator, device)
         view = readout(cfg["algo"], agent)
         curve_goals = _curve_goal_cells(mdp, int(cfg["eval"]["curve_goals"]))
 
