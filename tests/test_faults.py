@@ -252,6 +252,7 @@ def test_report_killed_at_a_random_write_leaves_each_file_old_or_new(tmp_path, t
 
 
 # ------------------------------------------------------------------------------------------- build and train (real)
+@pytest.mark.slow  # kills real dataset builds: ~35 s; tests/test_artifacts.py kills the build at every write step
 def test_a_build_killed_at_a_random_step_or_interrupted_is_never_taken_as_built(tmp_path, tally):
     """SIGKILL at a random durable-write step of a real ``bench build``, then Ctrl-C (SIGINT) at a random moment of
     another: each leaves the dataset rebuilt or verified, and Ctrl-C ends in one line with exit code 130."""
@@ -305,6 +306,7 @@ sys.exit(main(sys.argv[2:]))
 """
 
 
+@pytest.mark.slow  # kills a real training process at a random checkpoint: ~40 s; tests/test_train.py checks resume equality in-process
 def test_train_killed_after_a_random_checkpoint_resumes_to_the_same_record(umaze_name, datasets_root, tmp_path,
                                                                            tally):
     """A real ``bench train`` SIGKILLed right after its n-th checkpoint, with that checkpoint then truncated or not;

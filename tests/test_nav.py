@@ -143,6 +143,7 @@ def _grid_images(side: int) -> tuple[torch.Tensor, torch.Tensor]:
     return images, adj
 
 
+@pytest.mark.slow  # a learning check (~20 s)
 def test_distillation_drives_embedding_distances_to_shortest_paths_and_greedy_planning_then_succeeds():
     from scipy.stats import spearmanr
 

@@ -23,6 +23,7 @@ from tests.conftest import SMOKE_SIZE
 pytestmark = pytest.mark.paper_shapes
 
 MAX_BATCH = 256  # a larger paper batch takes seconds per CPU update (QRL's 4096: ~11 s); the widths stay the paper's
+MAX_IMAGE_BATCH = 16  # the image methods' ResNet-18s: the VAE's paper batch of 100 is ~10 s per CPU update
 UPDATES = 2
 MAZE = "umaze"
 
@@ -194,6 +195,7 @@ def test_nav_method_at_paper_widths_trains_and_navigates(method, nav_smoke_root,
     paper = nav.resolve(method, "tiny", "paper")
     smoke_metric = [f"local_metric.{k}={json.dumps(v)}" for k, v in nav.p2v.LOCAL_METRIC["smoke"].items()]
     steps = [f"train.steps={UPDATES}"] if int(paper["train"]["steps"]) else []
+    steps += [f"train.batch_size={min(int(paper['train']['batch_size']), MAX_IMAGE_BATCH)}"]
     cfg = nav.resolve(method, "tiny", "paper", 0, [
         "data.profile=smoke", f"data.root={nav_smoke_root}", "eval.episodes=2", *smoke_metric, *steps])
     for section in ("model", "loss", "optim"):

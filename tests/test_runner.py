@@ -523,6 +523,7 @@ FAKE_SWEEP_PROCESS = (
     "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
 
 
+@pytest.mark.slow  # real worker processes killed: ~30 s of process start-up
 def test_workers_of_a_killed_sweep_stop_instead_of_finishing_their_runs(tmp_path):
     """Only the sweep process is signalled (kill PID, not the process group): its pool workers notice they are
     orphaned and exit, so no run goes on for no one and no late record lands over the next sweep's."""
@@ -565,6 +566,7 @@ def _state(pid: int) -> str:
         return "X"
 
 
+@pytest.mark.slow  # a real sweep process killed and resumed: ~40 s of process start-up; the in-process interrupt and resume test stays fast
 def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
     """Ctrl-C (SIGINT to the process group) in a real `sweep` process with the local pool; then resume."""
     argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
@@ -619,6 +621,7 @@ def test_the_plan_records_each_methods_rows_and_the_settings_differences(tmp_pat
 
 
 # ------------------------------------------------------------------------------------------------- executors
+@pytest.mark.slow  # the real job through submitit-local (fast) covers this executor
 def test_submitit_local_executor_runs_the_fake_job(tmp_path):
     args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2", "--executor",
                       "submitit-local")

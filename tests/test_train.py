@@ -14,6 +14,7 @@ def _cfg(overrides=(), seed=0):
     return maze2d.resolve("gcbc", "umaze", "smoke", seed=seed, overrides=list(overrides))
 
 
+@pytest.mark.slow  # a learning check (~25 s)
 def test_gcbc_beats_random(umaze_name, tmp_path):
     cfg = _cfg(["train.steps=1500", "eval.episodes=40", "eval.protocols=[\"multi_goal\"]"])
     record = train.run(cfg, tmp_path / "gcbc.json", quiet=True)

@@ -40,6 +40,10 @@ from bench.perf.common import MatmulFlops, gemm_peak_gflops, median_ms, sync, sy
 
 MAZE_METHODS = ("gcbc", "qrl", "crl", "msg", "msg_her", "diffuser")
 COMPARE_RTOL = 1e-3  # |Δ| / max |value|, fp32 with TF32 off on both sides
+# The projection for one H100 before one was measured: an achieved 20 TFLOP/s (a third of its 67 TFLOP/s fp32 peak,
+# far below TF32's; these layers are small) and no update under 1 ms (kernel launches). `make gpu-check` replaces it.
+ASSUMED_H100_GFLOPS = 20_000.0
+ASSUMED_MIN_UPDATE_S = 1e-3
 
 
 @dataclass
@@ -222,7 +226,9 @@ def time_case(case: Case, device: str, reps: int, rates: dict) -> dict:
            "achieved_gflops": gflop / (ms * 1e-3), "bound_ms_fp32": gflop / rates["fp32"] * 1e3,
            "x_bound_fp32": ms / max(gflop / rates["fp32"] * 1e3, 1e-9),
            "paper_steps": case.paper_steps,
-           "projected_updates_h": None if case.paper_steps is None else case.paper_steps * ms / 3.6e6}
+           "projected_updates_h": None if case.paper_steps is None else case.paper_steps * ms / 3.6e6,
+           "assumed_h100_updates_h": None if case.paper_steps is None else
+           case.paper_steps * max(gflop / ASSUMED_H100_GFLOPS, ASSUMED_MIN_UPDATE_S) / 3600}
     if "tf32" in rates:
         row["bound_ms_tf32"] = gflop / rates["tf32"] * 1e3
     if device.startswith("cuda"):
@@ -292,7 +298,10 @@ def write_report(out: Path, meta: dict, sections: dict[str, list[dict]]) -> None
     if meta.get("max_batch"):
         lines.append(f"Dry mode: paper batches capped at {meta['max_batch']} (not the paper's cost).")
     notes = {"updates": "Each method's paper update on the device; `projected_updates_h` = the paper run's "
-                        "`train.steps` × the median (updates only: evaluation, data and planning come on top).",
+                        "`train.steps` × the median (updates only: evaluation, data and planning come on top); "
+                        "`assumed_h100_updates_h` = the same steps at an assumed "
+                        f"{ASSUMED_H100_GFLOPS / 1e3:.0f} TFLOP/s achieved on one H100, at least "
+                        f"{ASSUMED_MIN_UPDATE_S * 1e3:.0f} ms per update (a projection, not a measurement).",
              "compare": f"Loss and gradients on CPU and on the device for one batch (TF32 off): `max_rel_diff` is "
                         f"the largest difference over the largest value; pass at ≤ {COMPARE_RTOL:g}.",
              "runs": "Short paper-profile runs on umaze through the whole loop (sampler, updates, evaluation)."}
