@@ -22,7 +22,7 @@ def test_dry_mode_runs_every_case_and_writes_the_report(tmp_path):
     assert all(r["max_rel_diff"] == 0 or r["stochastic"] for r in data["compare"])
     assert {r["name"] for r in data["compare"] if not r["stochastic"]}, "no deterministic loss was compared"
     text = out.read_text()
-    assert "Dry mode: paper batches capped at 8" in text and "## updates" in text and "## compare" in text
+    assert "larger than 8 are capped" in text and "## updates" in text and "## compare" in text
 
 
 def test_every_method_of_every_table_has_a_case():

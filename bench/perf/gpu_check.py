@@ -130,9 +130,10 @@ def nav_cases(device: str, max_batch: int | None) -> list[Case]:
                     p2v.make_sampler(cfg, images, walks, graph, g).sample().to(device), _largest(cfg["train"]["steps"])))
     cfg = copy.deepcopy(vae.PROFILES["paper"])
     b = _cap(cfg["train"]["batch_size"], max_batch)
+    views = torch.randint(0, 256, (b, 1, size, size), dtype=torch.uint8, generator=g)
     out.append(Case("VAE update", f"{cfg['model']['encoder']} / {cfg['model']['decoder']}, batch {b}",
                     vae.make_agent(cfg, (size, size), device),
-                    TensorDict({"image": images[:b].unsqueeze(1).float() / 255}, batch_size=[b]).to(device),
+                    TensorDict({"image": views.float() / 255}, batch_size=[b]).to(device),
                     _largest(cfg["train"]["steps"])))
     return out
 
@@ -296,7 +297,8 @@ def write_report(out: Path, meta: dict, sections: dict[str, list[dict]]) -> None
              f"torch {meta['torch']}. Medians over {meta['reps']} repeats. Measured GEMM rates (GFLOP/s): "
              + ", ".join(f"{k} {v:,.0f}" for k, v in meta["rates"].items()) + "."]
     if meta.get("max_batch"):
-        lines.append(f"Dry mode: paper batches capped at {meta['max_batch']} (not the paper's cost).")
+        lines.append(f"Paper batches larger than {meta['max_batch']} are capped there (such a row is not the "
+                     "paper's cost; the `config` column gives the batch used).")
     notes = {"updates": "Each method's paper update on the device; `projected_updates_h` = the paper run's "
                         "`train.steps` × the median (updates only: evaluation, data and planning come on top); "
                         "`assumed_h100_updates_h` = the same steps at an assumed "
