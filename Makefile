@@ -62,9 +62,10 @@ perf: venv
 # The prepared device check (one GPU, under 10 min): every paper update timed against the GPU's GEMM rate, CPU vs
 # CUDA losses and gradients, one short paper run per Maze2D method -> results/perf-gpu.md. GPU_DEVICE=cpu: dry mode.
 GPU_DEVICE ?= cuda
-GPU_RUNS ?= 200
+GPU_RUNS ?= $(if $(filter cpu,$(GPU_DEVICE)),0,200)
+GPU_OUT ?= $(if $(filter cpu,$(GPU_DEVICE)),results/scratch/perf-gpu-dry.md,results/perf-gpu.md)
 gpu-check: venv
-	$(BIN)/python -m bench.perf.gpu_check --device $(GPU_DEVICE) --runs $(GPU_RUNS) --out results/perf-gpu.md
+	$(BIN)/python -m bench.perf.gpu_check --device $(GPU_DEVICE) --runs $(GPU_RUNS) --out $(GPU_OUT)
 
 test: venv
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=15

@@ -475,6 +475,26 @@ def test_runs_that_others_wait_on_are_started_first(tmp_path):
         for seed in (0, 1)]
 
 
+def test_the_estimate_goes_by_finished_records_of_the_same_method_column_and_profile(tmp_path):
+    specs = _plan(tmp_path, "gcbc,qrl", seeds=(0, 1, 2))
+    assert runner.estimate_line(specs, 2).startswith("estimate: none")
+
+    def finished(algo, seed, wall, suffix=""):
+        path = Path(suites.record_path(tmp_path / "results", SUITE, algo, "umaze", "smoke", seed))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.with_name(path.name + suffix).write_text(json.dumps({"status": "ok", "wall_time_s": wall}))
+
+    finished("gcbc", 0, 600.0)
+    finished("gcbc", 1, 1200.0, ".superseded-abc")  # moved aside by a fresh sweep: still a measured run
+    partial = Path(suites.record_path(tmp_path / "results", SUITE, "qrl", "umaze", "smoke", 0))
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    partial.write_text("{partial")  # unreadable: not counted
+    line = runner.estimate_line(specs, 2)
+    # three gcbc runs at the median 900 s on two workers: 1,800 s of wall time, 2,700 s of run time
+    assert "about 30 min of wall time on 2 worker(s) (45 min of run time)" in line
+    assert "for 3 of the 6 runs; 3 without any (e.g. qrl/umaze/seed0) not counted" in line
+
+
 def test_heavier_runs_start_first_among_equals_and_a_bad_weight_is_refused(tmp_path):
     specs = _plan(tmp_path, "gcbc,diffuser_controller,diffuser_qrl", seeds=(0,))
     weights = {"gcbc": 3.0, "qrl": 5.0, "diffuser_controller": 2.0}

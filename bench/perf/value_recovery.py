@@ -2,7 +2,7 @@
 method at its quick size, with FLOPs (matmuls, forward + backward; the IQE's interval sort is not a matmul and is
 not counted) against the fp32 GEMM rate of the same run; the goal sampler (batches/s); the measures over all states ×
 64 goal cells (the learning curve's evaluation) per method; data generation (transitions/s) and the exact V* (all-
-pairs BFS). One thread.
+pairs BFS); the all-pairs IQE broadcast against ``IQE.pairwise``. One thread.
 
 ``run(quick) -> list[dict]``; quick measures the same rows with fewer repeats.
 """
@@ -58,6 +58,26 @@ def method_rows(mdp, flat, peak: float, reps: int) -> list[dict]:
     return rows
 
 
+def iqe_pairs_rows(reps: int) -> list[dict]:
+    """The B × B IQE of Contrastive RL + quasimetric (forward + backward, 8 × 16 components): every pair broadcast
+    (each source's starts sorted once per target, as before ``IQE.pairwise``) against each source sorted once."""
+    from algos.qrl import IQE
+
+    iqe, rows = IQE(8, 16), []
+    for batch in (128, 256):
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(batch, 128, generator=g, requires_grad=True)
+        y = torch.randn(batch, 128, generator=g, requires_grad=True)
+        broadcast = median_ms(lambda: torch.cat([iqe(x[i:i + 64, None], y[None])
+                                                 for i in range(0, batch, 64)]).sum().backward(), reps=reps, warmup=2)
+        pairwise = median_ms(lambda: iqe.pairwise(x, y).sum().backward(), reps=reps, warmup=2)
+        rows += [{"name": "IQE all pairs, broadcast (64 sources at a time)", "config": f"{batch} × {batch}, fwd + bwd",
+                  "median_ms": broadcast},
+                 {"name": "IQE all pairs, IQE.pairwise (one sort per source)", "config": f"{batch} × {batch}, fwd + "
+                  f"bwd", "median_ms": pairwise, "rate": f"{broadcast / pairwise:.2f}x the broadcast form"}]
+    return rows
+
+
 def sampler_rows(mdp, flat, reps: int) -> list[dict]:
     goals = {"goal": {"kind": "mixture", "p_next": 0.2, "p_future": 0.5, "p_random": 0.3, "gamma": 0.99}}
     sampler = GoalSampler(flat, mdp, goals, 256, torch.Generator().manual_seed(0))
@@ -89,6 +109,7 @@ def run(quick: bool = False) -> list[dict]:
         flat = _dataset(mdp)
         reps = 5 if quick else 15
         return ([{"name": "GEMM 2048² fp32, 1 thread", "config": "peak reference", "achieved_gflops": peak}]
-                + method_rows(mdp, flat, peak, reps) + sampler_rows(mdp, flat, reps) + data_rows())
+                + method_rows(mdp, flat, peak, reps) + iqe_pairs_rows(reps) + sampler_rows(mdp, flat, reps)
+                + data_rows())
 
     return single_threaded("value_recovery", rows)

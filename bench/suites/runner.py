@@ -31,6 +31,7 @@ import importlib.util
 import json
 import os
 import shlex
+import statistics
 import sys
 import time
 import traceback
@@ -312,6 +313,45 @@ def schedule_weight(method: dict) -> float:
     return float(weight)
 
 
+def past_run_times(spec: RunSpec) -> list[float]:
+    """``wall_time_s`` of every finished record of ``spec``'s method, column and profile (any seed; the copies a
+    fresh sweep moved aside count too): what the estimate goes by."""
+    folder = Path(spec.record_path).parent
+    times = []
+    for path in sorted(folder.glob(f"{spec.profile}-seed*.json*")):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(record, dict) and record.get("status") == "ok" and record.get("wall_time_s"):
+            times.append(float(record["wall_time_s"]))
+    return times
+
+
+def estimate_line(queue: list[RunSpec], jobs: int) -> str:
+    """The sweep's expected wall time before it starts: each run at the median of its method's finished records in
+    the same column and profile, started in queue order on ``jobs`` workers (runs side by side may slow each other;
+    dependencies are not waited for)."""
+    known, unknown, workers = 0, [], [0.0] * max(1, jobs)
+    for spec in queue:
+        times = past_run_times(spec)
+        if not times:
+            unknown.append(spec.key)
+            continue
+        known += 1
+        soonest = min(range(len(workers)), key=workers.__getitem__)
+        workers[soonest] += statistics.median(times)
+    if not known:
+        return (f"estimate: none (no finished record of these {len(queue)} runs' method, column and profile to go "
+                "by)")
+    line = (f"estimate: about {max(workers) / 60:,.0f} min of wall time on {len(workers)} worker(s) "
+            f"({sum(workers) / 60:,.0f} min of run time), from finished records of the same method, column and "
+            f"profile for {known} of the {len(queue)} runs")
+    if unknown:
+        line += f"; {len(unknown)} without any (e.g. {unknown[0]}) not counted"
+    return line
+
+
 def dependents_first(specs: list[RunSpec]) -> list[RunSpec]:
     """``specs`` with the runs that others in ``specs`` wait on moved forward (most dependents first), so that the
     runs they unlock can fill a free worker while the independent runs still train; among equals the heaviest
@@ -554,6 +594,8 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     n_jobs, _ = ex.plan_resources(max(1, len(todo)), n_jobs, n_threads)
     console.print(f"suite {suite['name']}, profile {profile}, seeds {seed_list}: {len(plan.specs)} runs planned, "
                   f"{res.skipped} already done, {len(todo)} to run")
+    if todo:
+        console.print(estimate_line(dependents_first(todo), n_jobs), highlight=False)
     if todo:
         try:
             check_writable(runs_folder, len(todo) * RUN_DISK_BYTES, what="--results-dir: folder")
