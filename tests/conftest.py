@@ -39,3 +39,25 @@ def umaze_data(umaze_name, datasets_root):
     from bench.tasks.maze2d import datasets
 
     return datasets.load(umaze_name, root=datasets_root)
+
+
+@pytest.fixture(scope="session")
+def nav_tiny_smoke(tmp_path_factory):
+    """``(root, manifest)`` of the tiny street layout's smoke data set (rendered once per test worker)."""
+    from bench.tasks.nav import data as nav_data
+
+    root = tmp_path_factory.mktemp("navdata")
+    return root, nav_data.build("tiny", "smoke", 0, root=root, quiet=True)
+
+
+VIP_SMOKE_TASKS = ("reach", "slide")
+
+
+@pytest.fixture(scope="session")
+def vip_smoke_root(tmp_path_factory):
+    """A root holding the VIP table's smoke demo sets of ``VIP_SMOKE_TASKS`` and its smoke corpus."""
+    from bench.tasks.fetch import data as vip_data
+
+    root = tmp_path_factory.mktemp("vip_smoke")
+    vip_data.build_all("smoke", seed=0, root=root, tasks=VIP_SMOKE_TASKS, quiet=True)
+    return root

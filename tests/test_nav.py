@@ -37,19 +37,22 @@ def test_layouts_are_connected_symmetric_street_grids_that_grow(name):
 
 
 @pytest.fixture(scope="module")
-def tiny_smoke(tmp_path_factory):
-    root = tmp_path_factory.mktemp("navdata")
-    manifest = nav_data.build("tiny", "smoke", 0, root=root, quiet=True)
-    return root, manifest
+def tiny_smoke(nav_tiny_smoke):
+    return nav_tiny_smoke
 
 
-def test_the_builder_is_deterministic_per_seed_and_the_learner_keys_hold_no_positions(tiny_smoke, tmp_path):
+@pytest.mark.slow  # renders the layout twice more (~25 s)
+def test_the_builder_is_deterministic_per_seed(tiny_smoke, tmp_path):
     root, manifest = tiny_smoke
     again = nav_data.build("tiny", "smoke", 0, root=tmp_path / "again", quiet=True)
     assert again["sha256"] == manifest["sha256"]
     other = nav_data.build("tiny", "smoke", 1, root=tmp_path / "other", quiet=True)
     assert other["sha256"]["walks"] != manifest["sha256"]["walks"]
     assert other["sha256"]["images"] == manifest["sha256"]["images"]  # the same city, other walks
+
+
+def test_the_learner_keys_hold_no_positions_and_walks_follow_streets(tiny_smoke):
+    root, manifest = tiny_smoke
     data, _ = nav_data.load("tiny", "smoke", 0, root=root)
     layout = get_layout("tiny")
     assert data["images"].shape == (layout.num_nodes, 64, 64) and data["images"].dtype == torch.uint8

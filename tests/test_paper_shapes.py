@@ -150,13 +150,6 @@ def test_value_recovery_method_at_paper_widths_updates_and_reads_values(method, 
 
 
 # ------------------------------------------------------------------------------------------------ VIP table
-@pytest.fixture(scope="module")
-def vip_smoke_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("vip_paper_shapes")
-    vip.vip_data.build_all("smoke", seed=0, root=root, tasks=("reach",), quiet=True)
-    return root
-
-
 @pytest.mark.parametrize("method", list(vip.METHODS))
 def test_vip_method_at_paper_widths_pretrains_fits_and_rolls_out(method, vip_smoke_root, tmp_path):
     cfg = vip.resolve(method, "reach", "paper", 0, [
@@ -169,10 +162,8 @@ def test_vip_method_at_paper_widths_pretrains_fits_and_rolls_out(method, vip_smo
 
 # ------------------------------------------------------------------------------------------------ Plan2Vec table
 @pytest.fixture(scope="module")
-def nav_smoke_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("nav_paper_shapes")
-    nav.nav_data.build("tiny", "smoke", 0, root=root, quiet=True)
-    return root
+def nav_smoke_root(nav_tiny_smoke):
+    return nav_tiny_smoke[0]
 
 
 def test_local_metric_at_paper_widths_updates_and_scores_pairs(nav_smoke_root):

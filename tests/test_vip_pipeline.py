@@ -15,10 +15,11 @@ from bench.core.artifacts import ArtifactError
 from bench.core.records import read_record
 from bench.experiments import vip as vip_train
 from bench.tasks.fetch import data as vip_data
+from tests.conftest import VIP_SMOKE_TASKS
 
 torch.set_num_threads(1)
 
-SMOKE_TASKS = ("reach", "slide")
+SMOKE_TASKS = VIP_SMOKE_TASKS
 
 
 def _checksums(root, tasks=SMOKE_TASKS) -> dict:
@@ -30,10 +31,8 @@ def _checksums(root, tasks=SMOKE_TASKS) -> dict:
 
 
 @pytest.fixture(scope="module")
-def smoke_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("vip_smoke")
-    vip_data.build_all("smoke", seed=0, root=root, tasks=SMOKE_TASKS, quiet=True)
-    return root
+def smoke_root(vip_smoke_root):
+    return vip_smoke_root
 
 
 # ------------------------------------------------------------------------------------------------- data
