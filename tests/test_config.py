@@ -15,6 +15,12 @@ from bench.experiments import maze2d, vip
     ("eval.episodes=0", "eval.episodes=0: must be ≥ 1"),
     ("threads=0", "threads=0: must be ≥ 1"),
     ('eval.protocols=["single"]', "eval.protocols: unknown protocol 'single'; valid: single_goal"),
+    ("eval.protocols=[bogus]", r"eval.protocols=\[bogus\]: expected a JSON list of protocols like \[\"single_goal\"\] "
+                               r"\(quote each protocol\)"),
+    ("optim.lr=-1", "optim.lr=-1: a learning rate must be a positive number"),
+    ("optim.lr=0", "optim.lr=0: a learning rate must be a positive number"),
+    ("model.hidden=[]", r"model.hidden=\[\]: layer widths must be a non-empty list of positive integers"),
+    ("model.hidden=[256,0]", r"model.hidden=\[256, 0\]: layer widths must be a non-empty list"),
     ("logger.backend=mlflow", "logger.backend=mlflow: valid: csv"),
     ("device=tpu", "device=tpu: valid: cpu"),
 ])
@@ -22,6 +28,31 @@ def test_bad_maze_values_are_one_line_errors(override, message):
     with pytest.raises(ConfigError, match=message) as info:
         maze2d.resolve("gcbc", "umaze", "smoke", 0, [override])
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("resolve,override,message", [
+    (lambda o: vip.resolve("vip_rwr", "reach", "smoke", 0, o), "repr.lr=0", "repr.lr=0: a learning rate"),
+    (lambda o: vip.resolve("vip_bc", "reach", "smoke", 0, o), "policy.hidden=[]", r"policy.hidden=\[\]: layer widths"),
+    (lambda o: _nav().resolve("plan2vec", "tiny", "smoke", 0, o), "optim.lr=-1", "optim.lr=-1: a learning rate"),
+    (lambda o: _nav().resolve("plan2vec", "tiny", "smoke", 0, o), "local_metric.hidden=[16,-1]",
+     r"local_metric.hidden=\[16, -1\]: layer widths"),
+    (lambda o: _value_recovery().resolve("mc_qrl", "mountaincar", "smoke", 0, o), "optim.critic_lr=0",
+     "optim.critic_lr=0: a learning rate"),
+])
+def test_learning_rates_and_widths_of_every_table_are_checked(resolve, override, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        resolve([override])
+    assert "\n" not in str(info.value)
+
+
+def _nav():
+    from bench.experiments import nav
+    return nav
+
+
+def _value_recovery():
+    from bench.experiments import value_recovery
+    return value_recovery
 
 
 def test_negative_seed_and_cuda_without_cuda():

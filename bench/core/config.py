@@ -134,3 +134,39 @@ def check_ranges(cfg: dict, ranges: dict[str, tuple[float | None, float | None]]
             raise ConfigError(f"{key}={value}: must be {bounds}")
 
 
+
+
+def _leaves(node: Any, path: str = ""):
+    if isinstance(node, dict):
+        for key, value in node.items():
+            yield from _leaves(value, f"{path}.{key}" if path else str(key))
+    else:
+        yield path, node
+
+
+def check_common(cfg: dict) -> None:
+    """What every method's values obey, whichever table: a learning rate (a key named ``lr`` or ``*_lr``) is a
+    positive number, layer widths (a key ending in ``hidden``) a non-empty list of positive integers. One
+    ConfigError line naming the key."""
+    for key, value in _leaves(cfg):
+        last = key.rsplit(".", 1)[-1]
+        if last == "lr" or last.endswith("_lr"):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ConfigError(f"{key}={json.dumps(value)}: a learning rate must be a positive number")
+        elif last.endswith("hidden"):
+            if not (isinstance(value, list) and value and all(
+                    isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in value)):
+                raise ConfigError(f"{key}={json.dumps(value)}: layer widths must be a non-empty list of positive "
+                                  "integers, like [256, 256]")
+
+
+def check_names(key: str, value: Any, valid: Iterable[str], noun: str = "name") -> None:
+    """``value`` must be a list of ``noun``s from ``valid`` (a bare word in ``[a, b]`` is not JSON: quote each)."""
+    valid = list(valid)
+    example = json.dumps(valid[:1])
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"{key}={value if isinstance(value, str) else json.dumps(value)}: expected a JSON list of "
+                          f"{noun}s like {example} (quote each {noun}); valid: {', '.join(valid)}")
+    for name in value:
+        if name not in valid:
+            raise ConfigError(f"{key}: unknown {noun} {name!r}; valid: {', '.join(valid)}")

@@ -19,7 +19,8 @@ import torch
 
 import algos
 from bench.core import artifacts, deviations as deviations_data, loop
-from bench.core.config import ConfigError, apply_override, check_profile, check_ranges, deep_merge
+from bench.core.config import (ConfigError, apply_override, check_common, check_names, check_profile, check_ranges,
+                               deep_merge)
 from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, read_record, write_record
 from bench.tasks.maze2d import critic_probe, datasets, evaluate, pictures
 from bench.tasks.maze2d.datasets import PROFILE_SIZES
@@ -95,9 +96,9 @@ def validate(cfg: dict) -> None:
     check_ranges(cfg, RANGES)
     module, _ = algos.get(cfg["algo"])
     check_ranges(cfg, getattr(module, "CONFIG_RANGES", {}))
+    check_common(cfg)
+    check_names("eval.protocols", cfg["eval"]["protocols"], evaluate.PROTOCOLS, noun="protocol")
     for protocol in cfg["eval"]["protocols"]:
-        if protocol not in evaluate.PROTOCOLS:
-            raise ConfigError(f"eval.protocols: unknown protocol {protocol!r}; valid: {', '.join(evaluate.PROTOCOLS)}")
         if protocol == "ogbench_tasks" and not MAZES[cfg["maze"]].ogbench_tasks:
             raise ConfigError(f"eval.protocols: maze {cfg['maze']!r} has no ogbench_tasks (only medium and large do)")
     device = str(cfg["device"])

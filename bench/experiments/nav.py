@@ -42,7 +42,7 @@ import torch
 
 from algos import plan2vec as p2v
 from bench.core import artifacts, deviations as deviations_data, loop
-from bench.core.config import apply_override, check_ranges, get_dotted
+from bench.core.config import apply_override, check_common, check_ranges, get_dotted
 from bench.core.records import SCHEMA_VERSION, new_run_record, write_record
 from bench.tasks.maze2d.datasets import dataset_root
 from bench.tasks.nav import data as nav_data
@@ -128,6 +128,7 @@ def resolve(method: str, layout: str, profile: str, seed: int = 0, overrides: It
     if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
         raise ValueError(f"eval.protocols of a navigation run must be [{PROTOCOL!r}], got {cfg['eval']['protocols']}")
     check_ranges(cfg, {**RANGES, **getattr(module, "CONFIG_RANGES", {})})
+    check_common(cfg)
     for key, valid in getattr(module, "CONFIG_CHOICES", {}).items():  # before any work, not at make_agent
         if get_dotted(cfg, key) not in valid:
             raise ValueError(f"{key} = {get_dotted(cfg, key)!r}; valid: {', '.join(valid)}")

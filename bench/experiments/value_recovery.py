@@ -32,7 +32,7 @@ import torch
 from algos import crl, gcql, qrl
 from bench.core import artifacts, loop
 from bench.core import deviations as deviations_data
-from bench.core.config import apply_override, check_ranges
+from bench.core.config import apply_override, check_common, check_ranges
 from bench.core.records import SCHEMA_VERSION, new_run_record, write_record
 from bench.tasks.mountaincar import data as mc_data
 from bench.tasks.mountaincar import evaluate as mc_eval
@@ -126,6 +126,7 @@ def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: It
         raise ValueError(f"eval.protocols of a value-recovery run must be [{PROTOCOL!r}], got "
                          f"{cfg['eval']['protocols']}")
     check_ranges(cfg, RANGES)
+    check_common(cfg)
     return cfg
 
 

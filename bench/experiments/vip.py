@@ -64,7 +64,7 @@ from algos import vip as vip_mod
 from bench.core import deviations as deviations_data
 from bench.core import artifacts, loop
 from bench.core.agent import Agent
-from bench.core.config import apply_override, check_ranges
+from bench.core.config import apply_override, check_common, check_ranges
 from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, write_record
 from bench.tasks.fetch import data as vip_data
 from bench.tasks.fetch import envs as fetch
@@ -165,6 +165,7 @@ def resolve(method: str, task: str, profile: str, seed: int = 0, overrides: Iter
     if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
         raise ValueError(f"eval.protocols of a VIP-table run must be [{PROTOCOL!r}], got {cfg['eval']['protocols']}")
     check_ranges(cfg, RANGES)
+    check_common(cfg)
     return cfg
 
 
