@@ -32,6 +32,22 @@ def test_every_method_of_every_table_has_a_case():
     assert names == [*gpu_check.MAZE_METHODS, *value_recovery.METHODS, "nav", "vip"]
 
 
+def test_a_case_that_raises_is_reported_and_the_check_goes_on(tmp_path, monkeypatch):
+    def broken(algo, device, max_batch):
+        if algo == "qrl":
+            raise RuntimeError("a CUDA-only failure")
+        return real(algo, device, max_batch)
+
+    real = gpu_check.maze_case
+    monkeypatch.setattr(gpu_check, "maze_case", broken)
+    out = tmp_path / "perf.md"
+    assert gpu_check.main(["--device", "cpu", "--max-batch", "8", "--reps", "1", "--out", str(out), "--only=qrl",
+                           "--only=gcbc"]) == 1
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert [r["name"] for r in data["updates"]] == ["gcbc update"]
+    assert data["errors"] == [{"name": "qrl", "error": "RuntimeError: a CUDA-only failure"}]
+
+
 def test_bad_flags_are_one_line(capsys):
     assert gpu_check.main(["--device", "tpu"]) == 2
     assert "--device tpu: valid: cuda" in capsys.readouterr().err

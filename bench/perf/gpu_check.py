@@ -270,7 +270,10 @@ def short_runs(device: str, steps: int, data_root: Path, out_dir: Path) -> list[
             f"device={device}", f"dataset.root={data_root}", f"train.steps={steps}", f"train.eval_every={steps}",
             "train.log_every=50", "eval.episodes=10", "eval.curve_episodes=10"])
         started = time.perf_counter()
-        record = maze2d.run(cfg, out_dir / f"{algo}-umaze-paper-s0.json", quiet=True)
+        try:
+            record = maze2d.run(cfg, out_dir / f"{algo}-umaze-paper-s0.json", quiet=True)
+        except Exception as error:  # noqa: BLE001 - the next method's run still gets its turn
+            record = {"status": f"error: {type(error).__name__}: {error}"[:300]}
         rows.append({"name": f"{algo} paper run, {steps} updates", "status": record["status"],
                      "wall_s": time.perf_counter() - started, "timing": json.dumps(record.get("timing", {})),
                      "single_goal_success": record.get("metrics", {}).get("single_goal", {}).get("success")})
@@ -306,7 +309,8 @@ def write_report(out: Path, meta: dict, sections: dict[str, list[dict]]) -> None
                         f"{ASSUMED_MIN_UPDATE_S * 1e3:.0f} ms per update (a projection, not a measurement).",
              "compare": f"Loss and gradients on CPU and on the device for one batch (TF32 off): `max_rel_diff` is "
                         f"the largest difference over the largest value; pass at ≤ {COMPARE_RTOL:g}.",
-             "runs": "Short paper-profile runs on umaze through the whole loop (sampler, updates, evaluation)."}
+             "runs": "Short paper-profile runs on umaze through the whole loop (sampler, updates, evaluation).",
+             "errors": "Cases that raised (the check went on with the next one)."}
     for name, rows in sections.items():
         if rows:
             lines += ["", f"## {name}", "", notes.get(name, ""), "", *_table(rows)]
@@ -347,7 +351,7 @@ def main(argv=None) -> int:
     meta = {"command": "python -m bench.perf.gpu_check " + " ".join(argv if argv is not None else sys.argv[1:]),
             "device": f"{device} ({name})", "torch": torch.__version__, "reps": args.reps, "rates": rates,
             "max_batch": max_batch, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-    sections: dict[str, list[dict]] = {"updates": [], "compare": [], "runs": []}
+    sections: dict[str, list[dict]] = {"updates": [], "compare": [], "runs": [], "errors": []}
     out = Path(args.out)
     with tempfile.TemporaryDirectory() as scratch:
         data_root = Path(scratch) / "datasets"
@@ -357,11 +361,14 @@ def main(argv=None) -> int:
             bar = progress.add_task("device check: updates", total=len(cases))
             for label, make in cases:
                 progress.update(bar, description=f"device check: {label}")
-                made = make()
-                for case in made if isinstance(made, list) else [made]:
-                    sections["compare"].append({"name": case.name, **compare_devices(case, device)})
-                    sections["updates"].append(time_case(case, device, args.reps, rates))
-                    sync(device)
+                try:  # one case's failure is a row of the report, not the end of a short GPU loan
+                    made = make()
+                    for case in made if isinstance(made, list) else [made]:
+                        sections["compare"].append({"name": case.name, **compare_devices(case, device)})
+                        sections["updates"].append(time_case(case, device, args.reps, rates))
+                        sync(device)
+                except Exception as error:  # noqa: BLE001 - reported, counted as a failure, the next case runs
+                    sections["errors"].append({"name": label, "error": f"{type(error).__name__}: {error}"[:400]})
                 write_report(out, meta, sections)  # what is measured so far survives a timeout
                 progress.advance(bar)
         if args.runs:
@@ -369,6 +376,7 @@ def main(argv=None) -> int:
     write_report(out, meta, sections)
     failed = [r["name"] for r in sections["compare"] if r["verdict"].startswith("FAIL")]
     failed += [r["name"] for r in sections["runs"] if r["status"] != "ok"]
+    failed += [f"{r['name']} (error)" for r in sections["errors"]]
     print(f"wrote {out}" + (f"; FAILED: {', '.join(failed)}" if failed else "; every check passed"))
     return 1 if failed else 0
 
