@@ -350,9 +350,8 @@ class ContrastiveValueReadout:
         eye = torch.eye(self.num_actions, dtype=s.dtype, device=s.device)
         s_a, a = s[:, None, :].expand(-1, self.num_actions, -1), eye.expand(P, -1, -1)
         if isinstance(critic, QuasimetricContrastiveCritic):
-            sa = critic.sa_encoder(torch.cat([s_a, a], -1)).reshape(P * self.num_actions, -1)
-            d = critic.iqe.pairwise(sa, critic.g_encoder(g))  # [P·A, Q]
-            return d.reshape(P, self.num_actions, -1).transpose(1, 2)  # [P, Q, A]
+            sa = critic.sa_encoder(torch.cat([s_a, a], -1))  # [P, A, D]
+            return critic.iqe.pairwise(sa, critic.g_encoder(g)).transpose(1, 2)  # [P, Q, A]
         phi = critic.phi(s_a.reshape(P * self.num_actions, -1), a.reshape(P * self.num_actions, -1))  # [K, P·A, d]
         f = torch.einsum("kpd,kqd->kpq", phi, critic.psi(g)).amin(0)  # the pessimistic critic, as the actor reads it
         return -f.reshape(P, self.num_actions, -1).transpose(1, 2)

@@ -107,23 +107,21 @@ class QuasimetricCostCritic(nn.Module):
         self.step = mlp(latent_dim + ACTIONS, hidden, latent_dim, zero_last=True)
         self.projector = mlp(latent_dim, projector_hidden, self.iqe.input_size)
 
-    def forward(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        """``s`` and ``g`` of broadcastable leading shapes (``[P, 1, 2]`` and ``[1, Q, 2]`` give all pairs)."""
+    def after_each_action(self, s: torch.Tensor) -> torch.Tensor:
+        """``h(z_s + T([z_s, onehot a]))`` for every action a: ``[..., 3, K·D]``."""
         z = self.encoder(s)
         eye = torch.eye(ACTIONS, dtype=z.dtype, device=z.device)
         z_a = z.unsqueeze(-2).expand(*z.shape[:-1], ACTIONS, z.shape[-1])
-        z_next = z_a + self.step(torch.cat([z_a, eye.expand(*z.shape[:-1], ACTIONS, ACTIONS)], -1))
-        return self.iqe(self.projector(z_next), self.projector(self.encoder(g)).unsqueeze(-2))
+        return self.projector(z_a + self.step(torch.cat([z_a, eye.expand(*z.shape[:-1], ACTIONS, ACTIONS)], -1)))
+
+    def forward(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """``s`` and ``g`` of broadcastable leading shapes (``[P, 1, 2]`` and ``[1, Q, 2]`` give all pairs)."""
+        return self.iqe(self.after_each_action(s), self.projector(self.encoder(g)).unsqueeze(-2))
 
     def pairwise(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         """``C(s_i, ·, g_j)`` ``[P, Q, 3]`` for every state ``s`` ``[P, F]`` and goal ``g`` ``[Q, F]``: each
         (state, action)'s IQE starts are sorted once for all Q goals."""
-        z = self.encoder(s)
-        eye = torch.eye(ACTIONS, dtype=z.dtype, device=z.device)
-        z_a = z.unsqueeze(-2).expand(-1, ACTIONS, -1)
-        after = self.projector(z_a + self.step(torch.cat([z_a, eye.expand(len(z), -1, -1)], -1)))  # [P, 3, K·D]
-        d = self.iqe.pairwise(after.reshape(len(z) * ACTIONS, -1), self.projector(self.encoder(g)))  # [P·3, Q]
-        return d.reshape(len(z), ACTIONS, -1).transpose(1, 2)
+        return self.iqe.pairwise(self.after_each_action(s), self.projector(self.encoder(g))).transpose(1, 2)
 
 
 class GoalConditionedQLoss(LossModule):

@@ -299,29 +299,30 @@ def iqe_components(x: torch.Tensor, y: torch.Tensor, dim_per_component: int) -> 
     return interval_union_length(x, y).reshape(*batch_shape, K)
 
 
-def iqe_components_shared(x: torch.Tensor, ys: Sequence[torch.Tensor], dim_per_component: int) -> list[torch.Tensor]:
-    """``[d_k(x, y) for y in ys]`` for one source batch ``x`` ``[N, K·D]`` (the starts are sorted once)."""
+def _components_sharing_sources(x: torch.Tensor, ys: torch.Tensor, dim_per_component: int) -> torch.Tensor:
+    """``d_k(x, ys[g])`` ``[G, N, K]`` for sources ``x`` ``[N, K·D]`` and partners ``ys`` ``[G, N, K·D]``: each
+    source's starts are sorted once for its G partners."""
     N, K = x.shape[0], x.shape[-1] // dim_per_component
     xr = _wide(x).reshape(-1, dim_per_component).contiguous()
-    yr = torch.stack([_wide(y) for y in ys]).reshape(len(ys), -1, dim_per_component)
-    return list(interval_union_length(xr, yr).reshape(len(ys), N, K).unbind(0))
+    yr = _wide(ys).reshape(len(ys), -1, dim_per_component)
+    return interval_union_length(xr, yr).reshape(len(ys), N, K)
+
+
+def iqe_components_shared(x: torch.Tensor, ys: Sequence[torch.Tensor], dim_per_component: int) -> list[torch.Tensor]:
+    """``[d_k(x, y) for y in ys]`` for one source batch ``x`` ``[N, K·D]`` (the starts are sorted once)."""
+    return list(_components_sharing_sources(x, torch.stack(list(ys)), dim_per_component).unbind(0))
 
 
 def iqe_components_pairwise(x: torch.Tensor, y: torch.Tensor, dim_per_component: int,
                             max_elements: int = 1 << 22) -> torch.Tensor:
-    """``d_k(x_i, y_j)`` for every source ``x`` ``[N, K·D]`` and target ``y`` ``[M, K·D]`` → ``[N, M, K]``: each
-    source's starts are sorted once for all M targets (the broadcast form sorts them M times); sources go in chunks
-    of at most ``max_elements`` expanded target values, so memory stays bounded for large N × M."""
-    N, M, D = x.shape[0], y.shape[0], dim_per_component
-    K = x.shape[-1] // D
-    xr, yr = _wide(x).reshape(N, K, D), _wide(y).reshape(1, M, K, D)
-    rows = max(1, max_elements // max(1, M * K * D))
-    out = []
-    for i in range(0, N, rows):
-        n = min(rows, N - i)
-        ends = yr.expand(n, M, K, D).transpose(0, 1).reshape(M, n * K, D)  # [target, (source, component), D]
-        out.append(interval_union_length(xr[i:i + n].reshape(n * K, D), ends).reshape(M, n, K).transpose(0, 1))
-    return torch.cat(out)
+    """``d_k(x_i, y_j)`` for every source ``x`` ``[..., K·D]`` and target ``y`` ``[M, K·D]`` → ``[..., M, K]``:
+    each source's starts are sorted once for all M targets (the broadcast form sorts them M times); sources go in
+    chunks of at most ``max_elements`` expanded target values, so memory stays bounded for large N × M."""
+    lead, flat = x.shape[:-1], x.reshape(-1, x.shape[-1])
+    rows = max(1, max_elements // max(1, y.numel()))
+    out = [_components_sharing_sources(flat[i:i + rows], y[:, None, :].expand(-1, len(flat[i:i + rows]), -1),
+                                       dim_per_component).transpose(0, 1) for i in range(0, len(flat), rows)]
+    return torch.cat(out).reshape(*lead, y.shape[0], -1)
 
 
 class IQE(nn.Module):
@@ -353,8 +354,8 @@ class IQE(nn.Module):
         return self.reduce(iqe_components(x, y, self.dim_per_component), raw_alpha)
 
     def pairwise(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """``d(x_i, y_j)`` ``[N, M]`` for ``x`` ``[N, K·D]`` and ``y`` ``[M, K·D]`` (one sort per source); equal to
-        ``self(x[:, None], y[None])``."""
+        """``d(x_i, y_j)`` ``[..., M]`` for ``x`` ``[..., K·D]`` and ``y`` ``[M, K·D]`` (one sort per source);
+        equal to ``self(x[..., None, :], y)``."""
         return self.reduce(iqe_components_pairwise(x, y, self.dim_per_component))
 
     def from_source(self, x: torch.Tensor, ys: Sequence[torch.Tensor]) -> list[torch.Tensor]:
@@ -859,8 +860,7 @@ class QRLValueReadout:
             z = critic.encoder(s)  # [P, L]
             z_a = z[:, None, :].expand(-1, self.num_actions, -1)  # [P, A, L]
             after = critic.projector(critic.predict_next(z_a, eye.expand(len(s), -1, -1)))  # [P, A, D]
-            d = critic.iqe.pairwise(after.reshape(-1, after.shape[-1]), critic.projector(critic.encoder(g)))
-            out.append(d.reshape(len(s), self.num_actions, -1).transpose(1, 2))  # [P, Q, A]
+            out.append(critic.iqe.pairwise(after, critic.projector(critic.encoder(g))).transpose(1, 2))  # [P, Q, A]
         return torch.stack(out, -1).amax(-1)
 
 
