@@ -10,27 +10,12 @@ from pathlib import Path
 import torch
 
 from bench.core.records import atomic_write
-from bench.perf.common import gemm_peak_gflops
+from bench.perf.common import gemm_peak_gflops, markdown_table
 
 GROUPS = {"foundation": "bench.perf.foundation", "qrl": "bench.perf.qrl", "crl_msg": "bench.perf.crl_msg",
           "vip": "bench.perf.vip", "mppi": "bench.perf.mppi", "diffuser": "bench.perf.diffuser",
           "nav": "bench.perf.nav", "value_recovery": "bench.perf.value_recovery", "floor": "bench.perf.floor",
           "compiled": "bench.perf.compiled"}
-
-
-def _cell(value) -> str:
-    if isinstance(value, float):
-        return f"{value:,.3g}" if abs(value) < 100 else f"{value:,.0f}"
-    return str(value)
-
-
-def _table(rows: list[dict]) -> list[str]:
-    columns = []
-    for row in rows:
-        columns += [k for k in row if k not in columns and k not in ("group", "elapsed_s")]
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(_cell(row.get(c, "")) for c in columns) + " |" for row in rows]
-    return lines
 
 
 def _load_previous(path: Path) -> dict:
@@ -67,7 +52,7 @@ def main(args) -> int:
         module = importlib.import_module(GROUPS[group])
         rows = module.run(quick=not args.full)
         results[group] = {"rows": rows, "measured": stamp, "gemm_peak_gflops": peak}
-        print("\n".join(_table(rows)))
+        print("\n".join(markdown_table(rows)))
     command = f"python -m bench perf{' --full' if args.full else ''}" + (f" --only {' '.join(groups)}" if args.only else "")
     lines = [
         "# Throughput benchmarks", "",
@@ -80,7 +65,7 @@ def main(args) -> int:
             entry = results[group]
             lines += [f"## {group}", "", f"Measured {entry['measured']}; fp32 GEMM peak (4096² matmul) in that run: "
                       f"**{entry['gemm_peak_gflops'] or float('nan'):,.0f} GFLOP/s**.", ""]
-            lines += _table(entry["rows"]) + [""]
+            lines += markdown_table(entry["rows"]) + [""]
     lines.append(f"This run's benchmark time: {time.perf_counter() - started:,.0f} s; {threads} threads.")
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(out, lambda handle: handle.write("\n".join(lines) + "\n"))

@@ -37,6 +37,22 @@ def gemm_peak_gflops(device="cpu", n: int = 4096, reps: int = 3, dtype=torch.flo
     return 2 * n**3 / (ms * 1e-3) / 1e9
 
 
+def _cell(value) -> str:
+    if isinstance(value, float):
+        return f"{value:,.3g}" if abs(value) < 100 else f"{value:,.0f}"
+    return "" if value is None else str(value)
+
+
+def markdown_table(rows: list[dict], skip: tuple[str, ...] = ("group", "elapsed_s")) -> list[str]:
+    """Rows of a benchmark as a Markdown table: every column any row has (but ``skip``), in first-seen order."""
+    columns = []
+    for row in rows:
+        columns += [k for k in row if k not in columns and k not in skip]
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_cell(row.get(c)) for c in columns) + " |" for row in rows]
+    return lines
+
+
 def single_threaded(group: str, make_rows) -> list[dict]:
     """``make_rows()`` on one torch thread (the threads restored after), each row tagged with ``group`` and the
     group's elapsed time."""
