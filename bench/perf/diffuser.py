@@ -22,17 +22,19 @@ def _cfg(profile: str, maze: str) -> dict:
     return {**diffuser.PROFILES[profile], "maze": maze, "seed": 0}
 
 
-def _agent_and_batch(profile: str, maze: str):
+def _agent_and_batch(profile: str, maze: str, device="cpu", batch_size: int | None = None):
+    """``(agent, batch, cfg)``: the profile's agent on ``device`` and one batch of random windows of its horizon
+    (``batch_size``: the profile's unless given)."""
     cfg = _cfg(profile, maze)
-    agent = diffuser.make_agent(cfg, OBS_DIM, OBS_DIM, ACT_DIM, "cpu")
+    agent = diffuser.make_agent(cfg, OBS_DIM, OBS_DIM, ACT_DIM, torch.device(device))
     loss = agent.loss_module
     loss.normalizer.fit(torch.rand(100, ACT_DIM) * 2 - 1, torch.randn(100, OBS_DIM))
-    batch = int(cfg["train"]["batch_size"])
+    batch = int(batch_size or cfg["train"]["batch_size"])
     generator = torch.Generator().manual_seed(0)
     windows = torch.rand(batch, loss.horizon, ACT_DIM + OBS_DIM, generator=generator) * 2 - 1
     from tensordict import TensorDict
 
-    return agent, TensorDict({"trajectories": windows}, batch_size=[batch]), cfg
+    return agent, TensorDict({"trajectories": windows}, batch_size=[batch]).to(device), cfg
 
 
 def _rows(loss) -> str:

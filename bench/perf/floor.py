@@ -33,8 +33,9 @@ GEMM_OPS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::matm
             "aten::_mkldnn_convolution"}
 
 
-def quick_agent(algo: str, data=None):
-    """``(agent, batch, cfg)``: ``algo``'s quick-profile agent and one batch from the real goal sampler."""
+def quick_agent(algo: str, data=None, profile: str = "quick", device="cpu", batch_size: int | None = None):
+    """``(agent, batch, cfg)``: ``algo``'s agent at ``profile`` (quick by default) on ``device`` and one batch from
+    the real goal sampler (drawn on CPU, moved to ``device``); ``batch_size``: the profile's unless given."""
     import algos
     from bench.experiments import maze2d
     from bench.tasks.maze2d.mazes import get_maze
@@ -43,18 +44,19 @@ def quick_agent(algo: str, data=None):
     if algo == "diffuser":  # trained on trajectory windows, not goal-conditioned transitions
         from bench.perf.diffuser import _agent_and_batch
 
-        return _agent_and_batch("quick", DIFFUSER_MAZE)
-    cfg = maze2d.resolve(algo, "umaze", "quick")
+        return _agent_and_batch(profile, DIFFUSER_MAZE, device, batch_size)
+    overrides = [f"train.batch_size={batch_size}"] if batch_size else []
+    cfg = maze2d.resolve(algo, "umaze", profile, 0, overrides + ([f"device={device}"] if device != "cpu" else []))
     module, _ = algos.get(algo)
     torch.manual_seed(0)
-    agent = module.make_agent(cfg, 4, 4, 2, torch.device("cpu"))
+    agent = module.make_agent(cfg, 4, 4, 2, torch.device(device))
     data = synthetic_transitions(100_000) if data is None else data
     sampler = GoalConditionedSampler(data, maze2d.resolve_goal_specs(cfg, get_maze("umaze")),
                                      cfg["train"]["batch_size"], seed=0,
                                      success_radius=cfg["sampler"]["success_radius"])
     if getattr(agent, "on_step", None) and "bc_steps" in cfg.get("loss", {}):
         agent.on_step(cfg["loss"]["bc_steps"])  # MSG: time the (costlier) actor phase after behaviour cloning
-    return agent, sampler.sample(), cfg
+    return agent, sampler.sample().to(device), cfg
 
 
 def quick_update(algo: str, data=None):

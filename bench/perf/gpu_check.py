@@ -36,7 +36,7 @@ from tensordict import TensorDict
 
 from bench.core import loop
 from bench.core.records import atomic_write
-from bench.perf.common import MatmulFlops, gemm_peak_gflops, markdown_table, median_ms, sync, synthetic_transitions
+from bench.perf.common import MatmulFlops, gemm_peak_gflops, markdown_table, median_ms, sync
 
 MAZE_METHODS = ("gcbc", "qrl", "crl", "msg", "msg_her", "diffuser")
 COMPARE_RTOL = 1e-3  # |Δ| / max |value|, fp32 with TF32 off on both sides
@@ -62,32 +62,17 @@ def _cap(batch_size: int, max_batch: int | None) -> int:
 
 
 def maze_case(algo: str, device: str, max_batch: int | None) -> Case:
-    """``algo``'s paper agent on the device and one batch from its real sampler (synthetic transitions)."""
+    """``algo``'s paper agent on the device and one batch from its real sampler (synthetic transitions; Diffuser:
+    random windows of large's horizon, its longest), as ``make perf``'s floor group builds them."""
     import algos
-    from bench.experiments import maze2d
-    from bench.tasks.maze2d.mazes import get_maze
+    from bench.perf import floor
 
-    maze = get_maze("large" if algo == "diffuser" else "umaze")  # Diffuser: the longest paper horizon
-    _, profiles = algos.get(algo)
-    overrides = [f"device={device}"] if device.startswith("cuda") else []
-    batch = _cap(profiles["paper"]["train"]["batch_size"], max_batch)
-    cfg = maze2d.resolve(algo, maze.name, "paper", 0, overrides + [f"train.batch_size={batch}"])
-    module, _ = algos.get(algo)
-    torch.manual_seed(0)
-    agent = module.make_agent(cfg, 4, 4, 2, torch.device(device))
-    data = synthetic_transitions(200_000)
-    if algo == "diffuser":  # trajectory windows of its horizon; the normaliser fitted on the synthetic data
-        agent.loss_module.normalizer.fit(data["action"], data["observation"])
-        loss = agent.loss_module
-        windows = torch.rand(batch, loss.horizon, 6, generator=torch.Generator().manual_seed(0)) * 2 - 1
-        td = TensorDict({"trajectories": windows}, batch_size=[batch])
-    else:
-        td = maze2d.make_sampler(cfg, module, agent, data, maze, torch.device("cpu")).sample()
-    if getattr(agent, "on_step", None) and "bc_steps" in cfg.get("loss", {}):
-        agent.on_step(cfg["loss"]["bc_steps"])  # MSG: the (costlier) actor phase after behaviour cloning
-    width = cfg.get("model", {})
-    return Case(f"{algo} update", f"{maze.name}, batch {batch}, model {json.dumps(width)[:80]}", agent,
-                td.to(device), int(cfg["train"]["steps"]))
+    paper_batch = algos.get(algo)[1]["paper"]["train"]["batch_size"]
+    agent, batch, cfg = floor.quick_agent(algo, profile="paper", device=device,
+                                          batch_size=_cap(paper_batch, max_batch))
+    maze = floor.DIFFUSER_MAZE if algo == "diffuser" else "umaze"
+    return Case(f"{algo} update", f"{maze}, batch {batch.batch_size[0]}, model {json.dumps(cfg.get('model'))[:80]}",
+                agent, batch, int(cfg["train"]["steps"]))
 
 
 def value_recovery_case(method: str, device: str, max_batch: int | None, data_root: Path) -> Case:
