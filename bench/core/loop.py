@@ -33,6 +33,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from bench.core import progress as run_progress
 from bench.core.records import atomic_write
 
 
@@ -209,6 +210,7 @@ def train(agent, sample: Callable[[], object], steps: int, *, label: str, log_ev
             out, loss_keys, total = update(agent, sample())
             if agent.on_step is not None:
                 agent.on_step(step + 1)
+            run_progress.report(step + 1, steps, phase)  # the sweep's display (throttled; nothing when unset)
             first_bad = torch.where((first_bad < 0) & ~torch.isfinite(total.detach()),
                                     torch.full_like(first_bad, step), first_bad)
             for key in out.keys():

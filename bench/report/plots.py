@@ -54,7 +54,13 @@ def figure_legend(fig, axes, caption: str) -> None:
     fig.text(0.5, 0.005, caption, ha="center", va="bottom", fontsize=7, style="italic")
 
 
-def curves_figure(suite: dict, records: list[dict], maze: str):
+def profile_title(fig, what: str, profile: str | None) -> None:
+    """The figure's title: what it shows and the profile of the runs it draws (a quick figure never passes for a
+    paper one)."""
+    fig.suptitle(f"{what} ({profile} profile)" if profile else what, fontsize=10)
+
+
+def curves_figure(suite: dict, records: list[dict], maze: str, profile: str | None = None):
     """The learning-curve figure of one column (a panel per setting), or None when no run has a curve there."""
     plt = _plt()
     metric = suite.get("metric", "normalized_d4rl")
@@ -89,6 +95,7 @@ def curves_figure(suite: dict, records: list[dict], maze: str):
     if not any_line:
         plt.close(fig)
         return None
+    profile_title(fig, f"{suite['name']}: learning curves on {maze}", profile)
     figure_legend(fig, axes[0], CURVES_CAPTION)
     return fig
 
@@ -98,7 +105,7 @@ def plot_curves(suite: dict, records: list[dict], out_dir: Path, profile: str) -
     plt = _plt()
     made = []
     for maze in suite["mazes"]:
-        fig = curves_figure(suite, records, maze)
+        fig = curves_figure(suite, records, maze, profile)
         if fig is not None:
             path = out_dir / f"{profile}-curves-{maze}.png"
             save_png(fig, path)
@@ -107,7 +114,7 @@ def plot_curves(suite: dict, records: list[dict], out_dir: Path, profile: str) -
     return made
 
 
-def bars_figure(suite: dict, agg: list[dict], seed: pd.DataFrame | None):
+def bars_figure(suite: dict, agg: list[dict], seed: pd.DataFrame | None, profile: str | None = None):
     """The score chart: a panel per setting, our IQM with its CI per method and the published average beside it."""
     plt = _plt()
     settings = [s for s in suite["settings"] if any(a["setting"] == s["name"] for a in agg)]
@@ -127,6 +134,7 @@ def bars_figure(suite: dict, agg: list[dict], seed: pd.DataFrame | None):
         ax.set_title(s.get("label", s["name"]))
         ax.set_ylabel(suite.get("metric_label", suite.get("metric")))
         ax.grid(axis="y", alpha=0.3)
+    profile_title(fig, f"{suite['name']}: scores", profile)
     figure_legend(fig, axes[0], BARS_CAPTION)
     return fig
 
@@ -135,7 +143,7 @@ def plot_bars(suite: dict, agg: list[dict], seed: pd.DataFrame | None, out_dir: 
     if not agg:
         return None
     plt = _plt()
-    fig = bars_figure(suite, agg, seed)
+    fig = bars_figure(suite, agg, seed, profile)
     path = out_dir / f"{profile}-scores.png"
     save_png(fig, path)
     plt.close(fig)
