@@ -267,8 +267,8 @@ PROFILES = {
 
 
 def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> Agent:
-    if cfg.get("algo", "crl") != "crl":
-        raise ValueError(f"algos.crl builds 'crl', got {cfg.get('algo')!r}")
+    if cfg.get("method", "crl") != "crl":
+        raise ValueError(f"algos.crl builds 'crl', got {cfg.get('method')!r}")
     device = torch.device(device)
     model, optim, loss_cfg = cfg["model"], cfg["optim"], cfg["loss"]
     goal_dims = model.get("goal_dims")

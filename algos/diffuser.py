@@ -770,25 +770,12 @@ def _variant(profiles: dict, **planner) -> dict:
     return {name: {**p, "planner": {**p["planner"], **planner}} for name, p in profiles.items()}
 
 
-def _acting_with_diffuser(profiles: dict, *needs: str) -> dict:
-    """Profiles of a way to act with the ``diffuser`` run's trained model (``acts_with``): the maze experiment loads
-    that run's kept weights instead of training (its ``train`` section is unused); the runner fills ``needs.<dep>``
-    (the dependency's config hash) and ``inputs.<dep>`` (its record) from the suite's "needs"."""
-    deps = ("diffuser", *needs)
-    return {name: {**p, "acts_with": "diffuser", "needs": {d: None for d in deps}, "inputs": {d: None for d in deps}}
-            for name, p in profiles.items()}
-
-
 OPEN_LOOP_PROFILES = _variant(_BASE_PROFILES, controller="open_loop")  # ``diffuser``: trains the model, acts open loop
-PROFILES = _acting_with_diffuser(_BASE_PROFILES)  # ``diffuser_controller``: the authors' tracking controller
-GUIDED_PROFILES = _acting_with_diffuser(_variant(_BASE_PROFILES, controller="open_loop", guide="qrl"), "qrl")
+# ``diffuser_controller`` and ``diffuser_qrl`` act with the ``diffuser`` run's model (the registry's ``acts_with``):
+# the experiment loads that run's kept weights instead of training, so their ``train`` sections are unused.
+PROFILES = _BASE_PROFILES  # ``diffuser_controller``: the authors' tracking controller
+GUIDED_PROFILES = _variant(_BASE_PROFILES, controller="open_loop", guide="qrl")
 
-CONFIG_RANGES = {"model.dim": (1, None), "model.stride": (1, None), "model.kernel_size": (1, None), "model.n_groups": (1, None),
-                 "optim.lr": (0.0, None), "optim.ema_decay": (0.0, 1.0), "optim.ema_every": (1, None),
-                 "optim.ema_start": (0, None), "loss.action_weight": (0.0, None), "loss.loss_discount": (0.0, None),
-                 "planner.sampling_steps": (1, None), "planner.ddim_eta": (0.0, 1.0), "planner.replan_every": (0, None),
-                 "planner.guide_scale": (0.0, None), "planner.guide_steps": (0, None),
-                 "planner.guide_t_stopgrad": (0, None)}
 
 
 def per_maze(value, maze: str | None, key: str) -> int:
@@ -802,7 +789,7 @@ def per_maze(value, maze: str | None, key: str) -> int:
 
 def build_loss(cfg: dict, obs_dim: int, act_dim: int, device) -> DiffuserLoss:
     m, lc, o = cfg["model"], cfg["loss"], cfg["optim"]
-    maze = cfg.get("maze")
+    maze = cfg.get("column")
     steps, stride = per_maze(m["horizon"], maze, "model.horizon"), int(m.get("stride", 1))
     if steps % stride:
         raise ValueError(f"model.stride: {stride} does not divide model.horizon = {steps} (maze {maze}); "

@@ -71,7 +71,6 @@ _QRL_ROWS = deviations.rows(
 DEVIATIONS = {"mppi": _ROWS, "mppi_qrl": _ROWS + _QRL_ROWS}
 __doc__ = deviations.docstring(__doc__, DEVIATIONS)
 
-PLANNER = True  # nothing to train: the experiment builds the model and the cost and calls make_planner
 
 PROFILES = {
     "paper": {"planner": {"model": "simulator", "horizon": 64, "samples": 1000, "temperature": 1.0,
@@ -84,15 +83,10 @@ PROFILES = {
                           "iterations": 1, "cost": "sparse"},
               "train": {"steps": 0}, "eval": {"episodes": 4}},
 }
-# MPPI with QRL value: the same planner on a trained QRL run's latent dynamics, its quasimetric as the cost; the
-# runner fills ``needs.qrl`` (that run's config hash) and ``inputs.qrl`` (its record) from the suite's "needs".
-QRL_PROFILES = {
-    name: {**profile, "planner": {**profile["planner"], "model": "qrl", "cost": "qrl"},
-           "needs": {"qrl": None}, "inputs": {"qrl": None}}
-    for name, profile in PROFILES.items()
-}
-CONFIG_RANGES = {"planner.horizon": (1, None), "planner.samples": (1, None), "planner.temperature": (1e-12, None),
-                 "planner.noise_std": (0.0, None), "planner.iterations": (1, None)}
+# MPPI with QRL value: the same planner on a trained QRL run's latent dynamics, its quasimetric as the cost (the
+# registry's ``needs``: the experiment fills ``needs.qrl``, that run's config hash, and ``inputs.qrl``, its record).
+QRL_PROFILES = {name: {**profile, "planner": {**profile["planner"], "model": "qrl", "cost": "qrl"}}
+                for name, profile in PROFILES.items()}
 
 
 class QRLValue:

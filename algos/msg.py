@@ -246,7 +246,7 @@ class MSGLoss(LossModule):
         self.goal_key, self.autocast = goal_key, autocast
 
     def on_step(self, steps_done: int) -> None:
-        """Called by the loop after each update with the number of updates done so far (bench/train.py passes
+        """Called by the loop after each update with the number of updates done so far (bench/core/loop.py passes
         ``step + 1``): the next update is BC while ``steps_done < bc_steps``, so exactly ``bc_steps`` BC updates."""
         phase = steps_done < self.bc_steps
         if phase != self.bc_phase:
@@ -349,7 +349,6 @@ _SINGLE_GOAL = {"goal": {"kind": "eval_goal"}}
 _HER_GOALS = {"goal": {"kind": "mixture", "p_current": 0.1, "p_future": 0.6, "p_random": 0.3, "gamma": 0.99}}
 
 # settings that change how the kept policy acts, not what it learned: ``bench eval --set model.eval_action=mode``
-EVALUATION_KEYS = ("model.eval_action",)
 PROFILES = {
     "paper": _profile(steps=1_000_000, batch=256, eval_every=50_000, log_every=1000, goals=_SINGLE_GOAL,
                       num_critics=64, hidden=(256, 256, 256), bc_steps=50_000, autocast=None, goal_dims=None,
@@ -369,13 +368,13 @@ for _p in HER_PROFILES.values():
 
 
 def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> Agent:
-    """MSG (``cfg["algo"] == "msg"``) or MSG + HER (``"msg_her"``) from the profile sections of ``cfg``."""
-    algo = cfg.get("algo", "msg")
-    if algo not in ("msg", "msg_her"):
-        raise ValueError(f"algos.msg builds 'msg' or 'msg_her', got {algo!r}")
+    """MSG (``cfg["method"] == "msg"``) or MSG + HER (``"msg_her"``) from the profile sections of ``cfg``."""
+    method = cfg.get("method", "msg")
+    if method not in ("msg", "msg_her"):
+        raise ValueError(f"algos.msg builds 'msg' or 'msg_her', got {method!r}")
     device = torch.device(device)
     model, optim, loss_cfg = cfg["model"], cfg["optim"], cfg["loss"]
-    use_goal = algo == "msg_her"
+    use_goal = method == "msg_her"
     goal_dims = model.get("goal_dims") if use_goal else None
     impl = resolve_impl(model.get("ensemble_impl", "auto"), device)
     # absent keys (records made before they existed) rebuild the networks and the policy those records had

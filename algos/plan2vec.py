@@ -74,10 +74,6 @@ LOCAL_METRIC_ROWS = deviations.rows(
 DEVIATIONS = {"plan2vec": _ROWS + LOCAL_METRIC_ROWS}  # LOCAL_METRIC_ROWS: SPTM and Random ranking share them
 __doc__ = deviations.docstring(__doc__, DEVIATIONS)
 
-TASK = "nav"
-CONFIG_CHOICES = {"model.encoder": ("resnet18", "conv")}
-USES_GRAPH = True
-TRAINED = True
 
 LOCAL_METRIC = {
     "paper": {"epochs": 400, "batch_size": 16, "lr": 3e-5, "weight_decay": 0.01, "channels": 128,

@@ -97,7 +97,7 @@ Profiles and knobs
   the distance Adam can move a parameter in a run (≈ ``lr · steps``) stays the paper's; it follows command-line
   overrides of ``train.steps`` and reduces to the paper exactly at 200 000 steps. ``quick`` scales ``lambda_lr``
   only; ``paper`` and ``smoke`` scale nothing.
-- *Opt-in switches* (``OPTIONAL_CONFIG``; settable with ``--set``, left off and out of every profile so existing
+- *Opt-in switches* (the registry's ``optional_keys``, ``algos.registry.QRL_OPTIONAL``; settable with ``--set``, left off and out of every profile so existing
   records keep their config hash): ``loss.push_near_goals`` and ``loss.actor_future_goals`` (above),
   ``optim.cosine_decay`` (lrs that decay to 0 over ``train.steps``), ``model.iqe_fixed_alpha`` (hold the IQE
   max-mean mix α at a value instead of learning it).
@@ -135,6 +135,7 @@ from torchrl.objectives import LossModule
 
 from algos import iqe_native
 from algos.nets import _autocast
+from algos.registry import QRL_OPTIONAL
 from bench.core.agent import Agent
 from bench.core import deviations
 
@@ -666,16 +667,10 @@ class QRLLoss(LossModule):
 
 _PAPER_STEPS = 200_000
 
-# Opt-in switches, off (the value shown) in every profile and absent from them, so that records of runs without them
-# keep their config hash; set from the command line, e.g.
-# ``python -m bench train --algo qrl --maze large --profile quick --set loss.push_near_goals=16``.
-OPTIONAL_CONFIG = {"loss.actor_future_goals": False, "loss.push_near_goals": 0, "optim.cosine_decay": [],
-                   "model.iqe_fixed_alpha": None}
-
-
 def opt_in(section: dict, dotted: str):
-    """The value of opt-in switch ``dotted`` in its config ``section``, or its off value from ``OPTIONAL_CONFIG``."""
-    return section.get(dotted.rsplit(".", 1)[1], OPTIONAL_CONFIG[dotted])
+    """The value of opt-in switch ``dotted`` in its config ``section``, or its off value (the registry's
+    ``QRL_OPTIONAL``)."""
+    return section.get(dotted.rsplit(".", 1)[1], QRL_OPTIONAL[dotted])
 
 PROFILES: dict[str, dict] = {
     "paper": {

@@ -21,9 +21,6 @@ _ROWS = deviations.rows(
 DEVIATIONS = {"random": _ROWS}
 __doc__ = deviations.docstring(__doc__, DEVIATIONS)
 
-TASK = "nav"
-USES_GRAPH = True
-TRAINED = False
 
 PROFILES = {profile: {"train": {"steps": 0, "batch_size": 1, "log_every": 1}} for profile in ("paper", "quick", "smoke")}
 

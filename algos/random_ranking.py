@@ -31,8 +31,6 @@ DEVIATIONS = {"random_ranking": deviations.rows(
 ) + LOCAL_METRIC_ROWS}
 __doc__ = deviations.docstring(__doc__, DEVIATIONS)
 
-TASK = "nav"
-TRAINED = False
 
 PROFILES = {profile: {"train": {"steps": 0, "batch_size": 1, "log_every": 1}} for profile in ("paper", "quick", "smoke")}
 

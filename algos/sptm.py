@@ -32,9 +32,6 @@ DEVIATIONS = {"sptm": deviations.rows(
 ) + LOCAL_METRIC_ROWS}
 __doc__ = deviations.docstring(__doc__, DEVIATIONS)
 
-TASK = "nav"
-USES_GRAPH = True
-TRAINED = False
 
 PROFILES = {profile: {"train": {"steps": 0, "batch_size": 1, "log_every": 1}} for profile in ("paper", "quick", "smoke")}
 

@@ -60,10 +60,6 @@ _ROWS = deviations.rows(
 DEVIATIONS = {"vae": _ROWS}
 __doc__ = deviations.docstring(__doc__, DEVIATIONS)
 
-TASK = "nav"
-CONFIG_CHOICES = {"model.encoder": ("resnet18", "conv"), "model.decoder": ("authors", "conv")}
-USES_GRAPH = False
-TRAINED = True
 
 PROFILES = {
     "paper": {

@@ -78,21 +78,40 @@ def _rounded(value):
 
 
 def _cmd_train(args) -> int:
-    from bench.experiments import maze2d
-    from bench.tasks.maze2d import datasets
+    """``bench train --suite S --method M --column C``: one run of any table, through its experiment (as a sweep runs
+    it, without the runner's stamp)."""
+    import types
+
+    from rich.console import Console
 
     from bench.core.records import RUN_DISK_BYTES, check_writable, config_hash
+    from bench.suites import runner
+    from bench.suites.suite import load_suite, select_columns
 
-    cfg = maze2d.resolve(args.algo, args.maze, args.profile, args.seed, args.set or [])
+    suite = load_suite(args.suite)
+    if args.column is None and len(suite["columns"]) != 1:
+        raise ValueError(f"--column: suite {suite['name']} has the {suite['column_noun']}s "
+                         f"{', '.join(suite['columns'])}; name one")
+    column = args.column or suite["columns"][0]
+    select_columns(suite, column)
+    backend = runner.suite_backend(suite)
+    ok, why = backend.implemented(args.method)
+    if not ok:
+        raise ValueError(f"--method {args.method}: {why}")
+    cfg = backend.resolve(args.method, column, args.profile, args.seed, args.set or [])
     out = Path(args.out) if args.out else Path("results/scratch") / (
-        f"{args.algo}-{args.maze}-{args.profile}-seed{args.seed}-{config_hash(cfg)[:10]}.json")
+        f"{suite['name']}-{args.method}-{column}-{args.profile}-seed{args.seed}-{config_hash(cfg)[:10]}.json")
+    if out.is_dir() or out.suffix != ".json":
+        raise ValueError(f"--out {out}: a record is a .json file, not {'a folder' if out.is_dir() else out.name}")
     try:  # a full disk or an unwritable destination fails here, before the data is built or a step is trained
         check_writable(out.parent, RUN_DISK_BYTES, what="--out folder")
     except OSError as error:
         raise ValueError(str(error)) from None
-    datasets.ensure(cfg["maze"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]), root=cfg["dataset"]["root"])
-    record = maze2d.run(cfg, out, quiet=args.quiet)
-    summary = {p: {k: _rounded(v) for k, v in m.items() if not isinstance(v, list)} for p, m in record["metrics"].items()}
+    backend.prepare([types.SimpleNamespace(cfg=cfg, column=column)], Console(stderr=True, quiet=args.quiet))
+    run = runner.import_callable(backend.job)
+    record = run(cfg, out, quiet=args.quiet)
+    summary = {p: {k: _rounded(v) for k, v in m.items() if not isinstance(v, (list, dict))}
+               for p, m in record["metrics"].items() if isinstance(m, dict)}
     print(json.dumps({"status": record["status"], "record": str(out), "failure": record["failure"],
                       "wall_time_s": round(record["wall_time_s"], 1), "metrics": summary}, indent=1))
     return 0 if record["status"] == "ok" else 1
@@ -128,37 +147,35 @@ def _cmd_probe(args) -> int:
 
 def _cmd_list(args) -> int:
     if args.keys:
-        return _list_keys(args.keys, args.maze, args.profile)
-    import algos
-    from bench.core.config import PROFILES
+        return _list_keys(args.keys, args.column, args.profile)
+    from algos import registry
+    from bench.core.config import PROFILE_NAMES
     from bench.suites import suite as suites
-    from bench.tasks.fetch.data import TASK_NAMES
     from bench.tasks.maze2d.evaluate import PROTOCOLS
-    from bench.tasks.maze2d.mazes import MAZES
 
-    print("suites:", ", ".join(suites.available_suites()))
-    print("maze methods (qrl_maze2d):", ", ".join(algos.ALGORITHMS))
-    print("mazes:", ", ".join(MAZES))
-    print("protocols:", ", ".join(PROTOCOLS))
-    vip = suites.load_suite("vip_offline_rl")
-    print("VIP-table methods (vip_offline_rl):", ", ".join(m["algo"] for m in vip["methods"]))
-    print("Fetch tasks:", ", ".join(TASK_NAMES))
-    nav = suites.load_suite("plan2vec_navigation")
-    print("navigation methods (plan2vec_navigation):", ", ".join(m["algo"] for m in nav["methods"]))
-    print("navigation layouts:", ", ".join(nav["mazes"]))
-    print("profiles:", ", ".join(PROFILES))
-    print("settable keys of a method: python -m bench list --keys <method> [--maze M] [--profile P]")
+    for name in suites.available_suites():
+        suite = suites.load_suite(name)
+        print(f"suite {name}: methods {', '.join(m['method'] for m in suite['methods'])}; "
+              f"{suite['column_noun']}s {', '.join(suite['columns'])}")
+    unlisted = sorted(set(registry.METHODS) - {m["method"] for n in suites.available_suites()
+                                               for m in suites.load_suite(n)["methods"]})
+    if unlisted:
+        print("registry methods in no suite:", ", ".join(unlisted))
+    print("maze protocols:", ", ".join(PROTOCOLS))
+    print("profiles:", ", ".join(PROFILE_NAMES))
+    print("settable keys of a method: python -m bench list --keys <method> [--column C] [--profile P]")
     return 0
 
 
 def _list_keys(method: str, column: str | None, profile: str) -> int:
     """Every settable dotted key of ``method``'s resolved config, with its value and type."""
+    from algos import registry
     from bench.suites import runner
     from bench.suites import suite as suites
 
-    suite = next((s for s in (suites.load_suite(n) for n in ("vip_offline_rl", "plan2vec_navigation"))
-                  if method in [m["algo"] for m in s["methods"]]), None) or suites.load_suite("qrl_maze2d")
-    cfg = runner.suite_backend(suite).resolve(method, column or suite["mazes"][0], profile, 0, [])
+    suite = suites.load_suite(registry.get(method).suite)
+    cfg = runner.suite_backend(suite).resolve(method, column or suite["columns"][0], profile, 0, [])
+    optional = registry.get(method).optional_keys
 
     def walk(node, prefix):
         for key, value in node.items():
@@ -167,9 +184,9 @@ def _list_keys(method: str, column: str | None, profile: str) -> int:
             else:
                 yield f"{prefix}{key}", value
 
-    for key, value in walk(cfg, ""):
+    for key, value in [*walk(cfg, ""), *optional.items()]:
         kind = "any" if value is None else type(value).__name__
-        print(f"{key} = {json.dumps(value)}  ({kind})")
+        print(f"{key} = {json.dumps(value)}  ({kind}{', opt-in' if key in optional else ''})")
     return 0
 
 
@@ -178,18 +195,14 @@ def _rows_of(suite_name: str, method: str) -> dict[str, list[dict]]:
     from bench.suites import runner
     from bench.suites.suite import load_suite
 
-    suite = load_suite(suite_name)
-    rows = {"deviations": runner.suite_backend(suite).deviations(method)}
-    setting = runner.setting_differences(suite)
-    if setting is not None:
-        rows["setting_differences"] = setting
-    return rows
+    backend = runner.suite_backend(load_suite(suite_name))
+    return {"deviations": backend.deviations(method), "setting_differences": backend.differences}
 
 
 def current_rows(record: dict) -> dict[str, list[dict]]:
-    """The rows a suite record of today's code would hold: its method's deviations (from the suite's experiment) and,
-    where the suite has ``setting_notes``, the setting's differences."""
-    return _rows_of(record["runner"]["suite"], record["algo"])
+    """The rows a suite record of today's code would hold: its method's deviations and its experiment's setting
+    differences."""
+    return _rows_of(record["suite"], record["method"])
 
 
 def _cmd_migrate(args) -> int:
@@ -209,6 +222,22 @@ def _cmd_migrate(args) -> int:
     for path, message in out["errors"] + rows["errors"]:
         print(f"  {path}: {message}", file=sys.stderr)
     return 1 if out["errors"] or rows["errors"] else 0
+
+
+def sweep_then_report(args, backend=None, console=None, on_result=None) -> int:
+    """``bench sweep``: the runner's sweep, then (unless ``--no-report`` or it was interrupted or refused) the suite's
+    report from every record on disk."""
+    from rich.console import Console
+
+    from bench.report import build as report
+    from bench.suites import runner
+
+    console = console or Console(stderr=True)
+    code = runner.main(args, backend=backend, console=console, on_result=on_result)
+    if code in (0, 1) and not args.no_report:
+        out = report.generate(args.suite, args.results_dir, profile=args.profile, console=console)
+        console.print(f"report: {out['markdown']}  (tidy CSV: {out['csv']})")
+    return code
 
 
 def _cmd_perf(args) -> int:
@@ -246,19 +275,21 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--force", action="store_true", help="rebuild even if it exists")
     build.set_defaults(func=_cmd_build)
 
-    train = sub.add_parser("train", help="train and evaluate one run, write its record")
-    train.add_argument("--algo", required=True, help="method (python -m bench list)")
-    train.add_argument("--maze", required=True, help="umaze | medium | large")
+    train = sub.add_parser("train", help="train and evaluate one run of any table, write its record")
+    train.add_argument("--suite", default="qrl_maze2d", help="the table (default qrl_maze2d; python -m bench list)")
+    train.add_argument("--method", required=True, help="a method of the suite (python -m bench list)")
+    train.add_argument("--column", help="the suite's column: a maze, Fetch task or layout (default: the suite's only "
+                                        "one)")
     train.add_argument("--profile", default="quick", help="paper | quick | smoke (default quick)")
     train.add_argument("--seed", type=int, default=0, help="training seed (non-negative; default 0)")
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="dotted config override (repeatable)")
-    train.add_argument("--out", help="record path (default results/scratch/<algo>-<maze>-<profile>-seed<k>-<config "
-                                     "hash>.json: runs with other --set values never replace each other)")
+    train.add_argument("--out", help="record path (default results/scratch/<suite>-<method>-<column>-<profile>-seed<k>-"
+                                     "<config hash>.json: runs with other --set values never replace each other)")
     train.add_argument("--quiet", action="store_true")
     train.set_defaults(func=_cmd_train)
 
     rescore = sub.add_parser("eval", help="re-score a finished run's kept policy (no retraining)")
-    rescore.add_argument("--record", required=True, help="the run's record (results/runs/<suite>/<algo>/<maze>/...)")
+    rescore.add_argument("--record", required=True, help="a Maze2D run's record (results/runs/qrl_maze2d/<method>/<maze>/...)")
     rescore.add_argument("--protocol", action="append", help="protocol (repeatable; default: the record's)")
     rescore.add_argument("--episodes", type=int, help="episodes per protocol (default: the record's)")
     rescore.add_argument("--eval-seed", type=int, help="first evaluation seed (default: the record's)")
@@ -277,28 +308,21 @@ def build_parser() -> argparse.ArgumentParser:
     probe.add_argument("--record", required=True, action="append", help="the run's record (repeatable)")
     probe.set_defaults(func=_cmd_probe)
 
-    listing = sub.add_parser("list", help="list suites, methods, mazes, tasks, protocols, profiles (or a method's keys)")
+    listing = sub.add_parser("list", help="list suites, their methods and columns, protocols, profiles (or a method's keys)")
     listing.add_argument("--keys", metavar="METHOD", help="print every settable config key of METHOD with its type")
-    listing.add_argument("--maze", help="the maze (or Fetch task) of --keys (default umaze / reach)")
+    listing.add_argument("--column", help="the column of --keys (default: its suite's first)")
     listing.add_argument("--profile", default="quick", help="the profile of --keys (default quick)")
     listing.set_defaults(func=_cmd_list)
 
-    try:
-        from bench.suites import runner
+    from bench.report import build as report
+    from bench.suites import runner
 
-        sweep = sub.add_parser("sweep", help="run a suite over seeds (resumable) and write its report")
-        runner.add_arguments(sweep)
-        sweep.set_defaults(func=runner.main)
-    except ImportError:
-        pass
-    try:
-        from bench.report import build as report
-
-        rep = sub.add_parser("report", help="regenerate a suite's CSV + Markdown report from its records")
-        report.add_arguments(rep)
-        rep.set_defaults(func=report.main)
-    except ImportError:
-        pass
+    sweep = sub.add_parser("sweep", help="run a suite over seeds (resumable) and write its report")
+    runner.add_arguments(sweep)
+    sweep.set_defaults(func=sweep_then_report)
+    rep = sub.add_parser("report", help="regenerate a suite's CSV + Markdown report from its records")
+    report.add_arguments(rep)
+    rep.set_defaults(func=report.main)
 
     from bench.report import compare
 
@@ -315,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     perf.add_argument("--full", action="store_true", help="include paper-scale configs (slow on CPU)")
     perf.add_argument("--out", default="results/perf.md")
     perf.add_argument("--threads", type=int, default=1,
-                      help="torch threads (default 1: what each run of a sweep uses on this 2-core machine)")
+                      help="torch threads (default 1: what each run of a sweep uses)")
     perf.set_defaults(func=_cmd_perf)
     return parser
 

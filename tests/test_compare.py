@@ -12,7 +12,7 @@ from bench.suites import suite as suites
 def _record(tmp_path, algo, maze, seed, single, multi):
     path = tmp_path / "results" / "runs" / "qrl_maze2d" / algo / maze / f"quick-seed{seed}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec = {"schema": suites.current_schema(), "status": "ok", "algo": algo, "maze": maze, "profile": "quick",
+    rec = {"schema": suites.current_schema(), "status": "ok", "method": algo, "column": maze, "profile": "quick",
            "seed": seed, "metrics": {"single_goal": {"normalized_d4rl": single},
                                      "multi_goal": {"normalized_d4rl": multi}}}
     path.write_text(json.dumps(rec))
@@ -40,7 +40,7 @@ def repo(tmp_path):
 
 def test_compare_reads_the_revision_and_the_tree(repo):
     rows = compare.compare("qrl_maze2d", "HEAD", ["crl"], results_dir=repo / "results")
-    by_cell = {(r["maze"], r["setting"]): r for r in rows}
+    by_cell = {(r["column"], r["setting"]): r for r in rows}
     single, multi = by_cell["umaze", "single-goal"], by_cell["umaze", "multi-goal"]
     assert single["before"] == (20.0, 10.0, 3) and single["after"] == (22.0, 10.0, 3)
     assert single["shift"] == pytest.approx(0.2)
@@ -60,9 +60,9 @@ def test_compare_refuses_bad_input_in_one_line(repo):
 
 def test_after_holds_only_the_records_rerun_since_the_revision_unless_all_records(repo):
     rows = compare.compare("qrl_maze2d", "HEAD", ["crl"], results_dir=repo / "results")
-    large = {r["setting"]: r for r in rows if r["maze"] == "large"}
+    large = {r["setting"]: r for r in rows if r["column"] == "large"}
     assert large["single-goal"]["before"] == (1.0, pytest.approx(float("nan"), nan_ok=True), 1)
     assert large["single-goal"]["after"][2] == 0
     rows = compare.compare("qrl_maze2d", "HEAD", ["crl"], results_dir=repo / "results", changed_only=False)
-    large = {r["setting"]: r for r in rows if r["maze"] == "large"}
+    large = {r["setting"]: r for r in rows if r["column"] == "large"}
     assert large["single-goal"]["after"][:1] == (1.0,) and large["single-goal"]["after"][2] == 1

@@ -82,7 +82,7 @@ def test_cli_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys):
     from bench.cli import main
 
     out = tmp_path / "r.json"
-    assert main(["train", "--algo", "gcbc", "--maze", "umaze", "--profile", "smoke", "--set", "train.steps=-5",
+    assert main(["train", "--method", "gcbc", "--column", "umaze", "--profile", "smoke", "--set", "train.steps=-5",
                  "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: train.steps=-5: must be ≥ 0"] and not out.exists()

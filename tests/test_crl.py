@@ -26,7 +26,7 @@ def _batch(b=16, seed=0):
 
 def _agent(profile="smoke", **loss):
     cfg = copy.deepcopy(crl.PROFILES[profile])
-    cfg["algo"] = "crl"
+    cfg["method"] = "crl"
     cfg["loss"].update(loss)
     torch.manual_seed(0)
     return cfg, crl.make_agent(cfg, 4, 4, 2, "cpu")
@@ -185,7 +185,7 @@ def test_profiles_follow_the_contract():
 
 def test_goal_dims_full_state_option():
     cfg = copy.deepcopy(crl.PROFILES["smoke"])
-    cfg.update(algo="crl")
+    cfg.update(method="crl")
     cfg["model"]["goal_dims"] = None
     agent = crl.make_agent(cfg, 4, 4, 2, "cpu")
     assert agent.loss_module.critic_network.g_encoder.weights[0].shape[1] == 4

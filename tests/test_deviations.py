@@ -8,13 +8,14 @@ from pathlib import Path
 
 import pytest
 
+from algos import registry
 from bench.core import deviations
 from bench.suites import runner
 from bench.suites import suite as suites
 
 REPO = Path(__file__).resolve().parents[1]
-SUITE_METHODS = [(name, m["algo"]) for name in suites.available_suites()
-                 for m in suites.load_suite(name)["methods"] if m.get("algo")]
+SUITE_METHODS = [(name, m["method"]) for name in suites.available_suites()
+                 for m in suites.load_suite(name)["methods"] if m["method"]]
 
 
 @pytest.mark.parametrize("suite_name, algo", SUITE_METHODS)
@@ -26,21 +27,19 @@ def test_every_method_of_every_suite_has_rows(suite_name, algo):
 @pytest.mark.parametrize("suite_name, algo", SUITE_METHODS)
 def test_the_module_docstring_renders_the_rows(suite_name, algo):
     suite = suites.load_suite(suite_name)
-    module = importlib.import_module(suites.method_module(algo, next(
-        m.get("module") for m in suite["methods"] if m.get("algo") == algo)))
+    module = registry.get(algo, suite["name"]).load()
     doc = module.__doc__
     assert "[deviations]" not in doc
     for line in deviations.markdown_table(module.DEVIATIONS[algo]).splitlines()[2:]:
         assert line in doc, (algo, line)
 
 
-@pytest.mark.parametrize("suite_name", [n for n in suites.available_suites()
-                                        if suites.load_suite(n).get("setting_notes")])
-def test_every_setting_note_is_rows_its_docstring_renders(suite_name):
+@pytest.mark.parametrize("suite_name", suites.available_suites())
+def test_every_experiments_setting_differences_are_rows_its_docstring_renders(suite_name):
     suite = suites.load_suite(suite_name)
-    rows = runner.setting_differences(suite)
+    rows = runner.suite_backend(suite).differences
     assert deviations.is_rows(rows)
-    doc = importlib.import_module(suite["setting_notes"]).__doc__
+    doc = importlib.import_module(suite["backend"]).__doc__
     for line in deviations.markdown_table(deviations.from_dicts(rows)).splitlines()[2:]:
         assert line in doc
 
@@ -82,11 +81,10 @@ def test_every_method_of_the_committed_report_shows_a_table(suite_name):
     md = (REPO / "results" / f"{suite_name}.md").read_text()
     assert 'No "Deviations"' not in md and "No run of it records" not in md
     sections = re.split(r"^### ", md.split("\n## Deviations")[1], flags=re.M)[1:]
-    algos = {m["algo"] for m in suites.load_suite(suite_name)["methods"] if m.get("algo")}
+    algos = {m["method"] for m in suites.load_suite(suite_name)["methods"] if m["method"]}
     assert {re.search(r"\(`(\w+)`\)", s.splitlines()[0]).group(1) for s in sections} == algos
     for section in sections:
         body = section.split("\n## ")[0]
         assert "| value | paper value | why |" in body or "Same rows as" in body, section.splitlines()[0]
-    if suites.load_suite(suite_name).get("setting_notes"):
-        setting = md.split("## What differs from the paper's setting")[1].split("\n## ")[0]
-        assert "| value | paper value | why |" in setting
+    setting = md.split("## What differs from the paper's setting")[1].split("\n## ")[0]
+    assert "| value | paper value | why |" in setting

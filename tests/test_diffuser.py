@@ -352,7 +352,7 @@ def test_interpolated_rows_pass_through_every_row_and_are_linear_between():
 
 def test_stride_must_divide_the_horizon_and_sets_the_networks_rows():
     cfg = copy.deepcopy(D.PROFILES["paper"])
-    cfg["maze"], cfg["model"]["stride"] = "large", 4
+    cfg["column"], cfg["model"]["stride"] = "large", 4
     L = D.build_loss(cfg, 4, 2, "cpu")
     assert (L.horizon, L.stride) == (96, 4)
     cfg["model"]["stride"] = 5
@@ -398,7 +398,7 @@ def test_window_sampler_normalises_with_the_fitted_limits():
 
 def smoke_cfg(maze="umaze", profiles=None, **planner):
     cfg = copy.deepcopy((profiles or D.PROFILES)["smoke"])
-    cfg.update({"algo": "diffuser", "maze": maze, "seed": 0})
+    cfg.update({"method": "diffuser", "column": maze, "seed": 0})
     cfg["planner"].update(planner)
     return cfg
 
@@ -422,7 +422,7 @@ def test_ema_schedule_copies_then_averages_every_k_steps():
 def test_profiles_resolve_the_authors_per_maze_horizons_and_steps():
     for maze, (H, T) in {"umaze": (128, 64), "medium": (256, 256), "large": (384, 256)}.items():
         cfg = copy.deepcopy(D.PROFILES["paper"])
-        cfg["maze"] = maze
+        cfg["column"] = maze
         L = D.build_loss(cfg, 4, 2, "cpu")
         assert (L.horizon, L.n_timesteps) == (H, T)
     with pytest.raises(ValueError, match="no value for maze"):
@@ -540,9 +540,10 @@ def test_the_controller_acts_with_the_diffuser_runs_model_without_training_and_e
     for a, b in zip(agent.loss_module.state_dict().values(), base.loss_module.state_dict().values()):
         assert torch.equal(a, b)
     assert maze2d.rescore(tmp_path / "run.json") == record["metrics"]
-    with pytest.raises(ConfigError, match="model: diffuser_controller acts with the diffuser run's model"):
-        maze2d.run(maze2d.resolve("diffuser_controller", "umaze", "smoke", 0, SMOKE_RUN + [
-            f"inputs.diffuser={smoke_diffuser_run}", "model.dim=16"]), tmp_path / "other.json", quiet=True)
+    other = maze2d.run(maze2d.resolve("diffuser_controller", "umaze", "smoke", 0, SMOKE_RUN + [
+        f"inputs.diffuser={smoke_diffuser_run}", "model.dim=16"]), tmp_path / "other.json", quiet=True)
+    assert other["status"] == "failed" and other["failure"]["phase"] == "setup"
+    assert "ConfigError: model: diffuser_controller acts with the diffuser run's model" in other["failure"]["reason"]
 
 
 @pytest.fixture(scope="module")

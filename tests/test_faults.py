@@ -63,7 +63,7 @@ def audit(tally: Tally, results: Path, expected: dict[str, dict]) -> None:
         if rec is None:
             tally.corrupted += 1
             continue
-        on_disk[f"{rec['algo']}/{rec['maze']}/seed{rec['seed']}"] = rec
+        on_disk[f"{rec['method']}/{rec['column']}/seed{rec['seed']}"] = rec
     for key, rec in expected.items():
         if key not in on_disk:
             tally.lost += 1
@@ -84,7 +84,7 @@ def _sweep_code() -> str:
 def test_sweep_killed_at_a_random_moment_loses_no_finished_run(tmp_path, tally, round_):
     """SIGKILL to a whole sweep (parent and workers) at a random moment; then the same sweep again, twice."""
     argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
-            "--no-report", "--methods", "gcbc,qrl", "--mazes", "umaze,medium", "--seeds", "2", "--jobs", "2",
+            "--no-report", "--methods", "gcbc,qrl", "--columns", "umaze,medium", "--seeds", "2", "--jobs", "2",
             "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=0.4"]
     delay = RNG.uniform(0.5, 6.0)
     proc = subprocess.Popen([sys.executable, "-c", _sweep_code(), *argv], cwd=REPO, start_new_session=True,
@@ -107,7 +107,7 @@ def test_sweep_killed_at_a_random_moment_loses_no_finished_run(tmp_path, tally, 
 # ----------------------------------------------------------------------------------------------------- bad files
 @pytest.mark.parametrize("damage", ["truncate", "flip", "empty"])
 def test_a_truncated_or_flipped_record_is_rerun_never_trusted(tmp_path, tally, damage):
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "3", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "3", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
     good = records_on_disk(tmp_path)
     victim = suites.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", RNG.randrange(3))
@@ -138,7 +138,7 @@ def test_disk_full_at_the_record_write_keeps_the_record_and_prints_it(tmp_path, 
         return original(path, payload)
 
     monkeypatch.setattr(records, "write_json_atomic", full_disk)
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1", "--executor", "serial")
     c = quiet()
     assert runner.main(args, backend=FAKE, console=c) == 1
     tally.fault("disk full at record write")
@@ -157,7 +157,7 @@ def test_disk_full_at_the_record_write_keeps_the_record_and_prints_it(tmp_path, 
 
 
 def test_a_full_or_unwritable_destination_fails_before_any_work(tmp_path, tally, monkeypatch):
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "2", "--executor", "serial")
     # a disk with 1 MiB free
     monkeypatch.setattr(records.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 2**20, 2**20))
     c = quiet()
@@ -184,7 +184,7 @@ def test_train_refuses_an_unwritable_out_before_training(tmp_path, tally, capsys
     from bench.cli import main
 
     (tmp_path / "file").write_text("x")
-    assert main(["train", "--algo", "gcbc", "--maze", "umaze", "--profile", "smoke",
+    assert main(["train", "--method", "gcbc", "--column", "umaze", "--profile", "smoke",
                  "--out", str(tmp_path / "file" / "r.json")]) == 2
     tally.fault("train --out under a file")
     err = capsys.readouterr().err.strip().splitlines()
@@ -220,12 +220,12 @@ def test_report_killed_at_a_random_write_leaves_each_file_old_or_new(tmp_path, t
     PNGs): every file is whole, the old one or the new one."""
     from bench.report import build
 
-    args = sweep_args(tmp_path, "--methods", "gcbc,qrl", "--mazes", "umaze", "--seeds", "2", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc,qrl", "--columns", "umaze", "--seeds", "2", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
     results = tmp_path / "results"
     build.generate(SUITE, results, reps=200)
     old = {p: p.read_bytes() for p in results.glob("**/*") if p.is_file() and "runs" not in p.parts}
-    more = sweep_args(tmp_path, "--methods", "gcbc,qrl", "--mazes", "umaze,medium", "--seeds", "2", "--executor",
+    more = sweep_args(tmp_path, "--methods", "gcbc,qrl", "--columns", "umaze,medium", "--seeds", "2", "--executor",
                       "serial")
     assert runner.main(more, backend=FAKE, console=quiet()) == 0
     build.generate(SUITE, results, reps=200)  # what the report becomes, byte for byte; then the old one back
@@ -316,7 +316,7 @@ def test_train_killed_after_a_random_checkpoint_resumes_to_the_same_record(umaze
 
     settings = ["--set", "train.steps=120", "--set", "train.checkpoint_every=30", "--set", "train.eval_every=60",
                 "--set", "eval.episodes=2"]
-    argv = ["train", "--algo", "gcbc", "--maze", "umaze", "--profile", "smoke", "--quiet", *settings]
+    argv = ["train", "--method", "gcbc", "--column", "umaze", "--profile", "smoke", "--quiet", *settings]
     env = dict(os.environ, PYTHONPATH=str(REPO), GCRL_DATASETS=str(datasets_root))
     clean = subprocess.run([sys.executable, "-m", "bench", *argv, "--out", str(tmp_path / "clean.json")], cwd=REPO,
                            env=env, capture_output=True, text=True, timeout=600)

@@ -28,8 +28,10 @@ def test_dry_mode_runs_every_case_and_writes_the_report(tmp_path):
 def test_every_method_of_every_table_has_a_case():
     from bench.experiments import value_recovery
 
+    from algos import registry
+
     names = [name for name, _ in gpu_check.all_cases("cpu", 8, None)]
-    assert names == [*gpu_check.MAZE_METHODS, *value_recovery.METHODS, "nav", "vip"]
+    assert names == [*gpu_check.MAZE_METHODS, *registry.of_suite(value_recovery.SUITE), "nav", "vip"]
 
 
 def test_a_case_that_raises_is_reported_and_the_check_goes_on(tmp_path, monkeypatch):

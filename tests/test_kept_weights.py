@@ -115,6 +115,9 @@ def test_bench_eval_set_changes_how_a_kept_policy_acts_and_refuses_training_keys
 def test_a_record_says_where_its_wall_time_went(finished_run):
     _, record = finished_run
     timing = record["timing"]
-    assert set(timing) == {"setup_s", "sample_s", "update_s", "curve_eval_s", "final_eval_s", "pictures_s"}
-    assert all(v >= 0 for v in timing.values()) and timing["update_s"] > 0 and timing["final_eval_s"] > 0
-    assert sum(timing.values()) == pytest.approx(record["wall_time_s"], rel=0.1, abs=0.5)
+    phases = {"setup_s", "train_s", "eval_s", "weights_s", "pictures_s"}
+    assert phases | {"sample_s"} <= set(timing) <= phases | {"sample_s", "curve_eval_s"}  # curve_eval_s: if it evaluates
+    assert all(v >= 0 for v in timing.values()) and timing["train_s"] > 0 and timing["eval_s"] > 0
+    assert timing["train_s"] >= timing["sample_s"] + timing.get("curve_eval_s", 0.0)  # its sub-phases
+    phases = sum(v for k, v in timing.items() if k not in ("sample_s", "curve_eval_s"))
+    assert phases == pytest.approx(record["wall_time_s"], rel=0.1, abs=0.5)

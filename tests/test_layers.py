@@ -1,7 +1,8 @@
 """The shape of the house: no import cycles, each layer imports only the layers below it, every module imports.
 
 Layers (docs/interfaces.md): bench.core < algos, bench.tasks < bench.experiments < bench.suites, bench.report <
-bench.cli, bench.perf. The graph is read from the sources (function-level imports included, since a hidden import
+bench.cli, bench.perf; the method registry (algos.registry: data, no torch) is read by the runner and the report too,
+and the runner does not import the report (the CLI composes sweep-then-report). The graph is read from the sources (function-level imports included, since a hidden import
 is still a dependency), so the test needs no torch.
 """
 from __future__ import annotations
@@ -22,8 +23,8 @@ ALLOWED = {
     "algos": ("algos", "bench.core"),
     "bench.tasks": ("bench.core", "bench.tasks"),
     "bench.experiments": ("bench.core", "bench.tasks", "bench.experiments", "algos"),
-    "bench.suites": ("bench.core", "bench.suites", "bench.report"),  # the runner writes the report after a sweep
-    "bench.report": ("bench.core", "bench.suites.suite", "bench.report"),
+    "bench.suites": ("bench.core", "bench.suites", "algos.registry"),
+    "bench.report": ("bench.core", "bench.suites.suite", "bench.report", "algos.registry"),
     "bench.perf": ("bench.core", "bench.tasks", "bench.experiments", "bench.perf", "algos"),
     "bench.cli": ("bench", "algos"),
     "bench.__main__": ("bench.cli",),
@@ -100,7 +101,7 @@ def test_each_layer_imports_only_the_layers_below():
     for name, deps in graph().items():
         allowed = ALLOWED[room(name)]
         for dep in deps:
-            top_level_package = dep in PACKAGES  # `import algos` (the registry) is allowed wherever algos is
+            top_level_package = dep in PACKAGES  # `import algos` is allowed wherever algos is
             ok = any(dep == a or dep.startswith(a + ".") for a in allowed) or (
                 top_level_package and any(a == dep or a.startswith(dep + ".") for a in allowed))
             if not ok:
@@ -113,7 +114,7 @@ def test_the_graph_sees_function_level_imports():
     g = graph()
     assert "bench.tasks.maze2d.evaluate" in g["bench.tasks.maze2d.datasets"]
     assert "bench.core.agent" in g["algos.qrl"]
-    assert "bench.report.build" in g["bench.suites.runner"]  # imported inside sweep()
+    assert "bench.report.build" in g["bench.cli"]  # imported inside sweep_then_report()
 
 
 @pytest.mark.parametrize("chunk", [0, 1])

@@ -111,4 +111,7 @@ def test_first_non_finite_step_stops_the_run():
     agent.loss_module.forward = poisoned
     with pytest.raises(loop.NonFiniteLoss, match="loss_mse is not finite at step 13") as info:
         loop.train(agent, sample, 100, label="t", log_every=20, phase="fit", quiet=True)
-    assert info.value.step == 13 and loop.failure(info.value)["phase"] == "fit"
+    from bench.core.run import failure
+
+    entry = failure(info.value)
+    assert info.value.step == entry["step"] == 13 and entry["phase"] == "fit" and entry["cause"] == "run"

@@ -1,6 +1,6 @@
-"""bench.core.migrate: schema-1 records (real committed ones, trimmed) migrate to the hash the resolvers now give the
-same run, so a sweep classifies them "ok" and does not rerun them; migrating twice is the identity; ``bench
-migrate`` rewrites a results folder in place and counts what it did."""
+"""bench.core.migrate: schema-1 and schema-2 records (real committed ones, trimmed) migrate to the hash the resolvers
+now give the same run, so a sweep classifies them "ok" and does not rerun them; migrating twice is the identity;
+``bench migrate`` rewrites a results folder in place, relinks dependencies and counts what it did."""
 from __future__ import annotations
 
 import copy
@@ -20,6 +20,9 @@ REPO = Path(__file__).resolve().parents[1]
 # Real committed schema-1 records (results/runs/<key>.json before the schema-2 migration), one per method family
 # and both suites; curves, episode lists and the recorded Deviations text trimmed (the migration does not read them).
 SCHEMA1 = json.loads((REPO / "tests" / "data" / "records_schema1.json").read_text())
+# Real committed schema-2 records (git show f9be270:results/runs/<key>.json, schema 2), one per
+# table and kind, with two that need others (MPPI + QRL, Diffuser + QRL guidance) and what they need; trimmed.
+SCHEMA2 = json.loads((REPO / "tests" / "data" / "records_schema2.json").read_text())
 
 
 def runner_config(record: dict) -> dict:
@@ -27,13 +30,14 @@ def runner_config(record: dict) -> dict:
     overrides, then the suite's protocols and the threads; for a run that needs others, each dependency's config
     hash as the runner plans it today, from the dependency's committed record of the same maze, profile and seed)."""
     ru = record["runner"]
+    method, column = record.get("method", record.get("algo")), record.get("column", record.get("maze"))  # schema 3 / 1
     suite = suites.load_suite(ru["suite"])
     overrides = list(ru["overrides"]) + [protocols_override(ru["protocols"]), f"threads={int(ru['threads'])}"]
-    cfg = suite_backend(suite).resolve(record["algo"], record["maze"], record["profile"], record["seed"], overrides)
+    cfg = suite_backend(suite).resolve(method, column, record["profile"], record["seed"], overrides)
     if record["config"].get("needs"):
         cfg["needs"] = {}
         for dep in record["config"]["needs"]:
-            dep_path = (REPO / "results" / "runs" / ru["suite"] / dep / record["maze"]
+            dep_path = (REPO / "results" / "runs" / ru["suite"] / dep / column
                         / f"{record['profile']}-seed{record['seed']}.json")
             cfg["needs"][dep] = config_hash(runner_config(json.loads(dep_path.read_text())))
         cfg["inputs"] = record["config"].get("inputs")
@@ -46,9 +50,39 @@ def runner_config(record: dict) -> dict:
 FIDELITY_PASS = {"qrl", "crl", "msg", "msg_her"}
 
 
-def test_schema_is_2():
-    assert SCHEMA_VERSION == 2
+def test_schema_is_3():
+    assert SCHEMA_VERSION == 3
     assert all(rec["schema"] == 1 for rec in SCHEMA1.values())
+    assert all(rec["schema"] == 2 for rec in SCHEMA2.values())
+
+
+def test_schema2_records_become_the_committed_schema3_records_with_their_dependencies_relinked(tmp_path):
+    """The 2 → 3 step on real records: one record shape (suite, method, column, data, timing), the config renamed,
+    its hash recomputed without the data folders, and a dependent's ``needs`` pointed at its dependency's new hash,
+    so every one equals the committed record's config and hash (a sweep keeps it) with the same measurements."""
+    for key, rec in SCHEMA2.items():
+        write_json_atomic(tmp_path / "runs" / f"{key}.json", rec)
+    report = migrate_results(tmp_path)
+    assert not report["errors"] and sum(report["migrated"].values()) == len(SCHEMA2)
+    for key, old in SCHEMA2.items():
+        new = json.loads((tmp_path / "runs" / f"{key}.json").read_text())
+        committed = json.loads((REPO / "results" / "runs" / f"{key}.json").read_text())
+        suite, method, column, _ = key.split("/")
+        assert (new["schema"], new["suite"], new["method"], new["column"]) == (3, suite, method, column)
+        assert list(new)[:7] == ["schema", "status", "suite", "method", "column", "profile", "seed"]
+        assert not {"algo", "maze", "task", "dataset"} & set(new) and not {"algo", "maze", "task"} & set(new["config"])
+        assert new["config"] == committed["config"] and new["config_hash"] == committed["config_hash"], key
+        assert new["runner"]["config_hash"] == new["config_hash"] == config_hash(new["config"])
+        assert new["data"] == committed["data"] and new["runner"]["display"] == old["runner"]["method"]
+        for protocol, measures in committed["metrics"].items():  # the measurements are the ones recorded
+            if isinstance(measures, dict):
+                for name, value in measures.items():
+                    if not isinstance(value, (list, dict)):
+                        assert new["metrics"][protocol][name] == value, (key, protocol, name)
+    dependent = json.loads((tmp_path / "runs" / "qrl_maze2d/diffuser_qrl/umaze/quick-seed0.json").read_text())
+    qrl = json.loads((tmp_path / "runs" / "qrl_maze2d/qrl/umaze/quick-seed0.json").read_text())
+    assert dependent["config"]["needs"]["qrl"] == qrl["config_hash"] != SCHEMA2["qrl_maze2d/qrl/umaze/quick-seed0"][
+        "config_hash"]
 
 
 @pytest.mark.parametrize("key", sorted(SCHEMA1))
@@ -69,12 +103,8 @@ def test_migrated_record_matches_todays_config_and_is_kept_by_a_sweep(key, tmp_p
     if old["algo"] not in FIDELITY_PASS:  # and it is today's config: the renames map onto today's keys exactly
         assert new["config"] == canonical(cfg)
         assert new["config_hash"] == config_hash(cfg)
-    assert new["schema"] == new["config"]["schema"] == 2
-    # everything but the config, its hashes and the schema is as it was
-    strip = lambda r: {k: v for k, v in r.items() if k not in ("config", "config_hash", "schema", "runner")}  # noqa: E731
-    assert strip(new) == strip(old)
-    assert {k: v for k, v in new["runner"].items() if k != "config_hash"} == \
-           {k: v for k, v in old["runner"].items() if k != "config_hash"}
+    assert new["schema"] == new["config"]["schema"] == 3
+    assert new["metrics"].keys() <= old["metrics"].keys() and new["curve"] == old["curve"]
     path = suites.record_path(tmp_path, suite, algo, maze, old["profile"], old["seed"])
     write_json_atomic(path, old)
     assert suites.classify_record(path, config_hash(new["config"]))[0] == "schema"  # unmigrated: a sweep reruns it
@@ -143,11 +173,11 @@ def test_committed_records_are_current_and_kept_by_a_sweep():
 
 def test_deviation_text_becomes_the_methods_current_rows_and_no_hash_moves(tmp_path):
     """A record holding the docstring text of its method's Deviations (or nothing) gets its method's current rows
-    (and, in a suite with setting_notes, the setting's differences); recorded rows are kept; the config and its hash
+    (and its experiment's setting differences); recorded rows are kept; the config and its hash
     do not move, so a sweep still keeps the run."""
     from algos import msg, sptm
     from bench import cli
-    from bench.experiments import nav
+    from bench.experiments import maze2d, nav
 
     maze_path = REPO / "results" / "runs" / "qrl_maze2d" / "msg_her" / "umaze" / "quick-seed0.json"
     nav_path = REPO / "results" / "runs" / "plan2vec_navigation" / "sptm" / "tiny" / "quick-seed0.json"
@@ -166,7 +196,7 @@ def test_deviation_text_becomes_the_methods_current_rows_and_no_hash_moves(tmp_p
     assert out["current"] == 1
     got = json.loads((tmp_path / "runs" / "qrl_maze2d" / "msg_her" / "umaze" / "quick-seed0.json").read_text())
     assert got["runner"]["deviations"] == deviations.to_dicts(msg.DEVIATIONS["msg_her"])
-    assert "setting_differences" not in got["runner"]  # the maze suite has no setting_notes
+    assert got["runner"]["setting_differences"] == deviations.to_dicts(maze2d.DIFFERENCES)
     assert got["config"] == maze_rec["config"] and got["config_hash"] == config_hash(got["config"])
     got_nav = json.loads((tmp_path / "runs" / "plan2vec_navigation" / "sptm" / "tiny" / "quick-seed0.json").read_text())
     assert got_nav["runner"]["deviations"] == deviations.to_dicts(sptm.DEVIATIONS["sptm"])
@@ -185,5 +215,4 @@ def test_every_committed_record_holds_its_rows():
     for path in sorted((REPO / "results" / "runs").rglob("*.json")):
         runner = json.loads(path.read_text())["runner"]
         assert deviations.is_rows(runner["deviations"]), path
-        if suites.load_suite(runner["suite"]).get("setting_notes"):
-            assert deviations.is_rows(runner["setting_differences"]), path
+        assert deviations.is_rows(runner["setting_differences"]), path

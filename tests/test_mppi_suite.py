@@ -1,4 +1,5 @@
 """MPPI with GT dynamics as a suite method: resolved like any method, run by the maze experiment without training."""
+import re
 import io
 import json
 from pathlib import Path
@@ -55,18 +56,21 @@ def test_mppi_qrl_plans_on_the_kept_qrl_run(qrl_run, tmp_path):
 
 def test_mppi_qrl_refuses_missing_tampered_or_mismatched_qrl_weights(qrl_run, tmp_path):
     path, record = qrl_run
-    with pytest.raises(ConfigError, match="inputs.qrl: mppi_qrl needs a finished qrl run"):
-        maze2d.run(maze2d.resolve("mppi_qrl", "umaze", "smoke", 0, ["eval.episodes=1"]), tmp_path / "a.json", quiet=True)
-    with pytest.raises(maze2d.artifacts.ArtifactError, match="planned on 000000000000"):
-        maze2d.run(_mppi_qrl_cfg(path, ["needs.qrl=" + "0" * 64]), tmp_path / "b.json", quiet=True)
+    def refused(cfg, out, pattern, cause):  # the one failure rule: a failed record, its cause set where it was raised
+        record = maze2d.run(cfg, tmp_path / out, quiet=True)
+        assert record["status"] == "failed" and re.search(pattern, record["failure"]["reason"]), record["failure"]
+        assert record["failure"]["cause"] == cause and record["failure"]["phase"] == "setup"
+
+    refused(maze2d.resolve("mppi_qrl", "umaze", "smoke", 0, ["eval.episodes=1"]), "a.json",
+            "inputs.qrl: mppi_qrl needs a finished qrl run", "run")
+    refused(_mppi_qrl_cfg(path, ["needs.qrl=" + "0" * 64]), "b.json", "planned on 000000000000", "inputs")
     copy = tmp_path / "qrl.json"
     copy.write_text(path.read_text())
     weights = (path.parent / record["weights"]["file"]).read_bytes()
     middle = len(weights) // 2
     (tmp_path / record["weights"]["file"]).write_bytes(weights[:middle] + bytes([weights[middle] ^ 0xFF]) +
                                                       weights[middle + 1:])
-    with pytest.raises(maze2d.artifacts.ArtifactError, match=r"weights of run qrl/umaze/smoke-seed0 .*does not match"):
-        maze2d.run(_mppi_qrl_cfg(copy), tmp_path / "c.json", quiet=True)
+    refused(_mppi_qrl_cfg(copy), "c.json", r"weights of run qrl/umaze/smoke-seed0 .*does not match", "inputs")
 
 
 def test_the_runner_plans_the_qrl_dependency_first(tmp_path):
@@ -77,10 +81,10 @@ def test_the_runner_plans_the_qrl_dependency_first(tmp_path):
     backend = runner.Backend.of_module("bench.experiments.maze2d")
     plan = runner.build_plan(suite, "smoke", [0, 1], suites.select_methods(suite, "mppi_qrl"), ["umaze"], [],
                              str(tmp_path), backend)
-    assert [s.algo for s in plan.specs] == ["qrl", "qrl", "mppi_qrl", "mppi_qrl"]
+    assert [s.method for s in plan.specs] == ["qrl", "qrl", "mppi_qrl", "mppi_qrl"]
     qrl, dependent = plan.specs[0], plan.specs[2]
     assert dependent.cfg["needs"] == {"qrl": qrl.config_hash} and dependent.cfg["inputs"] == {"qrl": qrl.record_path}
-    assert [s.algo for s in runner.dependents_first(plan.specs)] == ["qrl", "qrl", "mppi_qrl", "mppi_qrl"]
+    assert [s.method for s in runner.dependents_first(plan.specs)] == ["qrl", "qrl", "mppi_qrl", "mppi_qrl"]
     assert runner.unmet_needs(dependent, suites.current_schema()) == ["qrl/umaze/seed0 (missing)"]
     # where the dependency's record lies is not part of the run's identity; its config is
     moved = dict(dependent.cfg, inputs={"qrl": "elsewhere.json"})
@@ -115,7 +119,7 @@ def test_a_finished_qrl_without_its_weights_is_rerun_before_the_planner_that_nee
         todo = [dependent]
         runner.rerun_for_weights(plan.specs, todo, SCHEMA_VERSION, res, Console(file=io.StringIO()))
         assert res.skipped == (1 if present else 0) and res.weights_rerun == ([] if present else [qrl.key])
-        return [s.algo for s in todo]
+        return [s.method for s in todo]
 
     assert planned(present=True) == ["mppi_qrl"] and path.exists()
     weights.write_bytes(b"kept weightz")  # damaged

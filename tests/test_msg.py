@@ -26,7 +26,7 @@ def _batch(b=16, seed=0, p_reached=0.3):
 
 def _agent(algo="msg", profile="smoke", model=None, loss=None):
     cfg = copy.deepcopy((msg.PROFILES if algo == "msg" else msg.HER_PROFILES)[profile])
-    cfg["algo"] = algo
+    cfg["method"] = algo
     cfg["model"].update(model or {})
     cfg["loss"].update(loss or {})
     torch.manual_seed(0)
@@ -417,7 +417,7 @@ def test_make_agent_policies():
         eps = (torch.atanh(a1) - loc) / scale  # a = tanh(loc + scale·ε)
         assert eps.abs().max() < 6
     with pytest.raises(ValueError):
-        msg.make_agent({**msg.PROFILES["smoke"], "algo": "crl"}, 4, 4, 2, "cpu")
+        msg.make_agent({**msg.PROFILES["smoke"], "method": "crl"}, 4, 4, 2, "cpu")
 
 
 def test_a_few_updates_run_and_stay_finite():

@@ -13,6 +13,8 @@ from rich.console import Console
 
 from algos import image_nets, plan2vec as p2v
 from bench.experiments import nav
+from algos import registry
+from bench.report import build as report
 from bench.suites import runner
 from bench.suites import suite as suites
 
@@ -21,9 +23,9 @@ SUITE = "plan2vec_navigation"
 
 def test_suite_matches_the_seed_table_and_the_backend():
     suite = suites.load_suite(SUITE)
-    assert runner.suite_backend(suite) == runner.Backend.of_module("bench.experiments.nav")
-    assert suite["mazes"] == ["tiny", "small", "medium"] and suite["column_noun"] == "layout"
-    assert [m["algo"] for m in suite["methods"]] == list(nav.METHODS)
+    assert runner.suite_backend(suite).job == "bench.experiments.nav:run"
+    assert suite["columns"] == ["tiny", "small", "medium"] and suite["column_noun"] == "layout"
+    assert [m["method"] for m in suite["methods"]] == list(registry.of_suite(SUITE))
     from bench.report.tables import load_seed_table, seed_value
 
     seed = load_seed_table(suite)
@@ -48,14 +50,15 @@ def test_a_smoke_sweep_runs_every_method_on_one_shared_graph_and_reports(tmp_pat
     monkeypatch.setenv("GCRL_DATASETS", str(tmp_path / "datasets"))
     console = Console(file=io.StringIO(), width=120)
     results = tmp_path / "results"
-    res = runner.sweep(SUITE, "smoke", seeds="1", mazes="tiny", results_dir=str(results), executor="serial",
-                       progress=False, report=True, console=console)
+    res = runner.sweep(SUITE, "smoke", seeds="1", columns="tiny", results_dir=str(results), executor="serial",
+                       progress=False, console=console)
+    report.generate(SUITE, results, profile="smoke", console=console)
     assert (res.planned, res.ok) == (5, 5), console.file.getvalue()[-3000:]
     records = {m: json.loads((results / "runs" / SUITE / m / "tiny" / "smoke-seed0.json").read_text())
-               for m in nav.METHODS}
-    cached = [records[m]["metrics"]["local_metric"]["cached"] for m in nav.METHODS]
+               for m in registry.of_suite(SUITE)}
+    cached = [records[m]["metrics"]["local_metric"]["cached"] for m in registry.of_suite(SUITE)]
     assert cached.count(False) == 1, "the local metric is trained once per (layout, seed)"
-    graphs = {json.dumps(records[m]["metrics"]["graph"], sort_keys=True) for m in nav.METHODS}
+    graphs = {json.dumps(records[m]["metrics"]["graph"], sort_keys=True) for m in registry.of_suite(SUITE)}
     assert len(graphs) == 1, "every method plans on the same graph"
     for m, rec in records.items():
         metrics = rec["metrics"]["navigation"]

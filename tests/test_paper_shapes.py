@@ -11,7 +11,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import algos
+from algos import registry
 from bench.core import loop
 from bench.experiments import maze2d, nav, value_recovery, vip
 from bench.suites.suite import load_suite, record_path
@@ -29,15 +29,15 @@ MAZE = "umaze"
 
 
 def _suite_methods(suite: str) -> list[str]:
-    return [m["algo"] for m in load_suite(suite)["methods"] if m.get("algo")]
+    return [m["method"] for m in load_suite(suite)["methods"] if m["method"]]
 
 
 def test_every_method_of_every_suite_is_covered_here():
-    covered = set(MAZE_TRAINED) | set(MAZE_PLANNERS) | set(MAZE_ACTING) | set(vip.METHODS) | set(nav.METHODS) | set(
-        value_recovery.METHODS)
+    covered = set(MAZE_TRAINED) | set(MAZE_PLANNERS) | set(MAZE_ACTING) | set(registry.of_suite(vip.SUITE)) | set(
+        registry.of_suite(nav.SUITE)) | set(registry.of_suite(value_recovery.SUITE))
     for suite in ("qrl_maze2d", "vip_offline_rl", "plan2vec_navigation", "value_recovery"):
         assert set(_suite_methods(suite)) <= covered, suite
-    assert set(algos.ALGORITHMS) <= covered
+    assert set(registry.METHODS) <= covered
 
 
 # ------------------------------------------------------------------------------------------------ Maze2D
@@ -52,8 +52,7 @@ MAZE_PLAN_OVERRIDES = {"diffuser": ["planner.sampling_steps=2"], "diffuser_contr
 
 
 def _maze_cfg(algo: str, datasets_root) -> dict:
-    _, profiles = algos.get(algo)
-    batch = profiles["paper"]["train"].get("batch_size")
+    batch = registry.get(algo).profile_table()["paper"]["train"].get("batch_size")
     overrides = [f"dataset.size={SMOKE_SIZE}", f"dataset.root={datasets_root}", f"train.steps={UPDATES}",
                  "eval.episodes=1", "eval.curve_episodes=1", *MAZE_PLAN_OVERRIDES.get(algo, [])]
     if batch is not None and batch > MAX_BATCH:
@@ -84,10 +83,9 @@ def maze_trained(umaze_name, umaze_data, datasets_root):
     out = {}
     for algo in MAZE_TRAINED:
         cfg = _maze_cfg(algo, datasets_root)
-        module, _ = algos.get(algo)
         torch.manual_seed(0)
-        agent = module.make_agent(cfg, obs_dim, obs_dim, act_dim, torch.device("cpu"))
-        sampler = maze2d.make_sampler(cfg, module, agent, umaze_data, maze, torch.device("cpu"))
+        agent = registry.get(algo).hook("make_agent")(cfg, obs_dim, obs_dim, act_dim, torch.device("cpu"))
+        sampler = maze2d.make_sampler(cfg, agent, umaze_data, maze, torch.device("cpu"))
         for _ in range(UPDATES):
             batch = sampler.sample()
             assert batch.batch_size[0] == cfg["train"]["batch_size"]
@@ -100,7 +98,7 @@ def maze_trained(umaze_name, umaze_data, datasets_root):
 @pytest.mark.parametrize("algo", MAZE_TRAINED)
 def test_maze_method_at_paper_widths_updates_and_acts(algo, maze_trained):
     agent, cfg, _ = maze_trained[algo]
-    paper = algos.get(algo)[1]["paper"]
+    paper = registry.get(algo).profile_table()["paper"]
     for section in ("model", "loss"):  # the paper's networks and losses, untouched by the overrides
         assert cfg.get(section) == paper.get(section), section
     _act_once(agent.policy)
@@ -109,22 +107,20 @@ def test_maze_method_at_paper_widths_updates_and_acts(algo, maze_trained):
 @pytest.mark.parametrize("algo", MAZE_PLANNERS)
 def test_maze_planner_at_paper_settings_plans_once(algo, maze_trained, datasets_root):
     cfg = _maze_cfg(algo, datasets_root)
-    module, profiles = algos.get(algo)
-    assert cfg["planner"]["horizon"] == profiles["paper"]["planner"]["horizon"]
-    policy = maze2d.planner_policy(cfg, module, get_maze(MAZE), needed={"qrl": maze_trained["qrl"][0]})
+    assert cfg["planner"]["horizon"] == registry.get(algo).profile_table()["paper"]["planner"]["horizon"]
+    policy = maze2d.planner_policy(cfg, get_maze(MAZE), needed={"qrl": maze_trained["qrl"][0]})
     _act_once(policy)
 
 
 @pytest.mark.parametrize("algo", MAZE_ACTING)
 def test_maze_method_acting_with_the_paper_diffuser_plans_once(algo, maze_trained, datasets_root):
     cfg = _maze_cfg(algo, datasets_root)
-    module, _ = algos.get(algo)
     needed = {"diffuser": maze_trained["diffuser"], "qrl": maze_trained["qrl"][0]}
-    _act_once(maze2d.acting_agent(cfg, module, "cpu", needed=needed).policy)
+    _act_once(maze2d.acting_agent(cfg, "cpu", needed=needed).policy)
 
 
 # ------------------------------------------------------------------------------------------------ value recovery
-@pytest.mark.parametrize("method", list(value_recovery.METHODS))
+@pytest.mark.parametrize("method", list(registry.of_suite(value_recovery.SUITE)))
 def test_value_recovery_method_at_paper_widths_updates_and_reads_values(method, tmp_path, monkeypatch):
     """The run itself is checked at smoke (tests/test_value_recovery.py); its measures read 2,601 states × every
     hilltop cell, a minute at QRL's paper IQE (64 × 32), so this reads a few pairs."""
@@ -132,7 +128,7 @@ def test_value_recovery_method_at_paper_widths_updates_and_reads_values(method, 
 
     monkeypatch.setenv("GCRL_DATASETS", str(tmp_path / "datasets"))
     value_recovery.mc_data.ensure("smoke", 0, quiet=True)
-    paper = value_recovery.profiles(method)["paper"]
+    paper = registry.get(method).profile_table()["paper"]
     cfg = value_recovery.resolve(method, "mountaincar", "paper", 0, [
         "data.profile=smoke", f"train.batch_size={min(paper['train']['batch_size'], MAX_BATCH)}"])
     assert cfg["model"] == paper["model"]
@@ -150,14 +146,14 @@ def test_value_recovery_method_at_paper_widths_updates_and_reads_values(method, 
 
 
 # ------------------------------------------------------------------------------------------------ VIP table
-@pytest.mark.parametrize("method", list(vip.METHODS))
+@pytest.mark.parametrize("method", list(registry.of_suite(vip.SUITE)))
 def test_vip_method_at_paper_widths_pretrains_fits_and_rolls_out(method, vip_smoke_root, tmp_path):
     cfg = vip.resolve(method, "reach", "paper", 0, [
         "data.profile=smoke", f"data.root={vip_smoke_root}", f"cache.dir={tmp_path / 'encoders'}",
         f"repr.steps={UPDATES}", f"policy.steps={UPDATES}", "eval.episodes=1", "eval.envs=1"])
     rec = vip.run(cfg, tmp_path / "record.json")
     assert rec["status"] == "ok", rec["failure"]
-    assert rec["metrics"]["rollouts"] == 1
+    assert rec["metrics"]["fixed_goal"]["episodes"] == 1
 
 
 # ------------------------------------------------------------------------------------------------ Plan2Vec table
@@ -181,7 +177,7 @@ def test_local_metric_at_paper_widths_updates_and_scores_pairs(nav_smoke_root):
     assert local.shape == (6, 6) and torch.isfinite(local).all()
 
 
-@pytest.mark.parametrize("method", list(nav.METHODS))
+@pytest.mark.parametrize("method", list(registry.of_suite(nav.SUITE)))
 def test_nav_method_at_paper_widths_trains_and_navigates(method, nav_smoke_root, tmp_path):
     paper = nav.resolve(method, "tiny", "paper")
     smoke_metric = [f"local_metric.{k}={json.dumps(v)}" for k, v in nav.p2v.LOCAL_METRIC["smoke"].items()]

@@ -16,6 +16,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TanhNormal
 
+from algos import registry
 from algos import iqe_native, qrl
 from bench.core.loop import update
 
@@ -233,7 +234,7 @@ def test_iqe_is_asymmetric():
 
 def _smoke_cfg(**loss_overrides) -> dict:
     cfg = copy.deepcopy(qrl.PROFILES["smoke"])
-    cfg["algo"] = "qrl"
+    cfg["method"] = "qrl"
     cfg["loss"].update(loss_overrides)
     return cfg
 
@@ -469,12 +470,12 @@ def test_push_near_goals_adds_the_input_space_nearest_pairs():
 
 
 def test_opt_in_switches_are_settable_but_absent_from_every_profile():
-    """``OPTIONAL_CONFIG`` keys can be set from the command line; no profile lists them, so a run without them keeps
+    """The registry's ``optional_keys`` of QRL can be set from the command line; no profile lists them, so a run without them keeps
     the config hash its record was written with; a misspelt key still fails and names the valid ones."""
     from bench.experiments import maze2d
     from bench.core.records import config_hash
 
-    for dotted in qrl.OPTIONAL_CONFIG:
+    for dotted in registry.get("qrl").optional_keys:
         section, key = dotted.split(".")
         assert all(key not in prof[section] for prof in qrl.PROFILES.values())
     plain = maze2d.resolve("qrl", "umaze", "quick", 0)

@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 from rich.console import Console
 
+from bench import cli
 from bench.report import build as report
 from bench.report import tables
 from bench.suites import runner
@@ -31,11 +32,11 @@ def write_run(results: Path, algo: str, maze: str, seed: int, profile: str = "qu
               deviations: list[dict] | None = None, protocols=None) -> dict:
     results.mkdir(parents=True, exist_ok=True)
     suite = suites.load_suite(SUITE)
-    method = next(m for m in suite["methods"] if m["algo"] == algo)
+    method = next(m for m in suite["methods"] if m["method"] == algo)
     protocols = protocols or suites.method_protocols(suite, method)
     cfg = fake_resolve(algo, maze, profile, seed, [f"fake.marker_dir={marker or results}",
                                                    runner.protocols_override(protocols)])
-    spec = runner.RunSpec(suite=SUITE, method=method["display"], algo=algo, maze=maze, profile=profile, seed=seed,
+    spec = runner.RunSpec(suite=SUITE, display=method["display"], method=algo, column=maze, profile=profile, seed=seed,
                           protocols=protocols, overrides=["train.steps=100"], cfg=cfg,
                           config_hash=runner.config_hash(cfg),
                           record_path=str(suites.record_path(results, SUITE, algo, maze, profile, seed)),
@@ -67,7 +68,7 @@ def populated(tmp_path_factory):
     partial.write_text('{"schema": 1, "status": "ok", "metr')
     old = suites.record_path(results, SUITE, "crl", "large", "quick", 0)
     old.parent.mkdir(parents=True, exist_ok=True)
-    old.write_text(json.dumps({"schema": 0, "status": "ok", "algo": "crl", "maze": "large", "metrics": {
+    old.write_text(json.dumps({"schema": 0, "status": "ok", "method": "crl", "column": "large", "metrics": {
         "single_goal": {"normalized_d4rl": 999.0}}}))
     out = report.generate(SUITE, results, console=Console(file=io.StringIO()), reps=2000)
     return results, out
@@ -80,13 +81,13 @@ def test_tidy_csv(populated):
     # ok records: gcbc+qrl 18 quick x 2 protocols, msg 2 x 1, gcbc smoke 1 x 2; 5 scalar metrics each
     assert len(df) == (18 * 2 + 2 * 1 + 1 * 2) * 5
     assert set(df["metric"]) == {"normalized_d4rl", "normalized_d4rl_se", "normalized_local", "return", "episodes"}
-    assert not df.duplicated(["algo", "maze", "profile", "seed", "protocol", "metric"]).any()
+    assert not df.duplicated(["method", "column", "profile", "seed", "protocol", "metric"]).any()
     assert 999.0 not in set(df["value"])                       # the other-schema record is not mixed in
-    assert "crl" not in set(df["algo"])                         # failed / partial / old-schema: no rows
-    row = df[(df.algo == "qrl") & (df.maze == "large") & (df.seed == 2) & (df.protocol == "multi_goal")
+    assert "crl" not in set(df["method"])                         # failed / partial / old-schema: no rows
+    row = df[(df.method == "qrl") & (df.column == "large") & (df.seed == 2) & (df.protocol == "multi_goal")
              & (df.metric == "normalized_d4rl") & (df.profile == "quick")]
     assert row["value"].item() == fake_score("qrl", "large", 2, "multi_goal")
-    assert set(df[df.algo == "msg"]["protocol"]) == {"single_goal"}
+    assert set(df[df.method == "msg"]["protocol"]) == {"single_goal"}
 
 
 EVAL_SE = re.compile(r"; eval se [0-9.]+")
@@ -131,7 +132,7 @@ def test_markdown_table_layout_values_and_seed_numbers(populated):
     with_se = _table_rows(md.split("## Results")[1], keep_eval_se=True)
     assert re.search(r"\(3 seeds; eval se [0-9.]+\)", with_se["GCBC"]["Single-Goal medium"])
     # averages: mean over mazes of per-maze means; the seed's own average beside it; MSG's is partial -> marked
-    qa = np.mean([np.mean([fake_score("qrl", mz, s, "multi_goal") for s in range(3)]) for mz in suite["mazes"]])
+    qa = np.mean([np.mean([fake_score("qrl", mz, s, "multi_goal") for s in range(3)]) for mz in suite["columns"]])
     assert rows["QRL"]["Multi-Goal **Average**"] == f"**{qa:.2f}** · seed 165.07"
     assert rows["MSG (#critic=64)"]["Single-Goal **Average**"].endswith("(1/3 mazes) · seed 105.80")
     # methods without modules keep their row with the seed's numbers
@@ -177,10 +178,10 @@ def test_seed_averages_reproduce_the_published_ones():
     n = 0
     for setting, published in suite["seed_averages"].items():
         for method, value in published.items():
-            assert tables.seed_average(seed, setting, suite["mazes"], method) == pytest.approx(value, abs=0.006)
+            assert tables.seed_average(seed, setting, suite["columns"], method) == pytest.approx(value, abs=0.006)
             n += 1
     assert n == 17
-    assert tables.seed_average(seed, "multi-goal", suite["mazes"], "MSG (#critic=64)") is None
+    assert tables.seed_average(seed, "multi-goal", suite["columns"], "MSG (#critic=64)") is None
 
 
 def test_aggregates_are_stratified_bootstrap_iqm(populated):
@@ -280,7 +281,7 @@ def test_report_reads_only_records(populated):
     code = ("import sys; sys.path.insert(0, %r)\n"
             "from bench.report import build as report\n"
             "report.generate(%r, %r, reps=100)\n"
-            "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('algos.', 'bench.experiments.maze2d', 'bench.tasks.maze2d.datasets'))]\n"
+            "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('algos.', 'bench.experiments.maze2d', 'bench.tasks.maze2d.datasets')) and m != 'algos.registry']\n"
             "assert not bad, bad\n" % (str(REPO), SUITE, str(results)))
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
 
@@ -288,13 +289,13 @@ def test_report_reads_only_records(populated):
 def test_sweep_writes_the_report_at_the_end(tmp_path):
     parser = runner.add_arguments(argparse.ArgumentParser())
     args = parser.parse_args(["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"),
-                              "--no-progress", "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2",
+                              "--no-progress", "--methods", "gcbc", "--columns", "umaze", "--seeds", "2",
                               "--executor", "serial", "--set", f"fake.marker_dir={tmp_path}"])
     c = Console(file=io.StringIO(), width=200)
-    assert runner.main(args, backend=FAKE, console=c) == 0
+    assert cli.sweep_then_report(args, backend=FAKE, console=c) == 0
     md = (tmp_path / "results" / f"{SUITE}.md").read_text()
     assert "**profile**: `smoke`" in md and "(2 seeds" in md
-    assert "sweep --suite qrl_maze2d --profile smoke --seeds 2 --methods gcbc --mazes umaze" in md
+    assert "sweep --suite qrl_maze2d --profile smoke --seeds 2 --methods gcbc --columns umaze" in md
 
 
 def test_evaluation_se_combines_the_runs_episode_errors():
@@ -308,11 +309,11 @@ def test_method_label_says_what_ran_and_the_seed_lookup_still_matches():
     """A suite method's ``label`` template is filled from its records' config ("MSG (#critic=8)" for quick runs), the
     Method cell names the seed's row beside it, and the seed's values are still found by the method's display name."""
     suite = suites.load_suite("qrl_maze2d")
-    msg = next(m for m in suite["methods"] if m["algo"] == "msg")
+    msg = next(m for m in suite["methods"] if m["method"] == "msg")
     seed = tables.load_seed_table(suite)
 
     def rec(k, maze="umaze", seed_=0):
-        return {"status": "ok", "algo": "msg", "maze": maze, "seed": seed_, "profile": "quick",
+        return {"status": "ok", "method": "msg", "column": maze, "seed": seed_, "profile": "quick",
                 "config": {"model": {"num_critics": k}}, "metrics": {"single_goal": {"normalized_d4rl": 50.0}}}
 
     assert tables.method_label(msg, []) == "MSG (#critic=64)" == msg["display"]
@@ -325,7 +326,7 @@ def test_method_label_says_what_ran_and_the_seed_lookup_still_matches():
     assert row[("single-goal", "umaze")]["seed"] == (101.10, 26.30)  # the seed's published 64-critic row
     assert "| MSG (#critic=8) · seed: MSG (#critic=64) |" in tables.table_markdown(suite, table)
     assert tables.build_table(suite, [rec(64)], seed)["rows"]["MSG (#critic=64)"]["label"] == "MSG (#critic=64)"
-    gcbc = next(m for m in suite["methods"] if m["algo"] == "gcbc")
+    gcbc = next(m for m in suite["methods"] if m["method"] == "gcbc")
     assert tables.method_label(gcbc, [dict(rec(8), algo="gcbc")]) == "GCBC"  # no template: the display name
 
 
@@ -345,9 +346,9 @@ def test_the_report_shows_one_picture_per_method_and_maze(tmp_path):
     folder = tmp_path / "runs" / "qrl_maze2d" / "gcbc" / "umaze"
     folder.mkdir(parents=True)
     (folder / "quick-seed1.rollouts.png").write_bytes(b"\x89PNG")
-    records = [{"algo": "gcbc", "maze": "umaze", "status": "ok", "seed": s, "_path": f"runs/qrl_maze2d/gcbc/umaze/"
+    records = [{"method": "gcbc", "column": "umaze", "status": "ok", "seed": s, "_path": f"runs/qrl_maze2d/gcbc/umaze/"
                 f"quick-seed{s}.json", "pictures": {"rollouts": f"quick-seed{s}.rollouts.png"}} for s in (2, 1)]
-    records.append({"algo": "qrl", "maze": "umaze", "status": "ok", "seed": 0, "_path": "x.json"})  # no picture
+    records.append({"method": "qrl", "column": "umaze", "status": "ok", "seed": 0, "_path": "x.json"})  # no picture
     lines = pictures_markdown(suite, records, tmp_path)
     shown = [line for line in lines if line.startswith("![")]
     assert shown == ["![GCBC, umaze, seed 1](runs/qrl_maze2d/gcbc/umaze/quick-seed1.rollouts.png)\n"]

@@ -27,6 +27,7 @@ from bench.core import records as core_records
 from bench.suites import executors
 from bench.suites import runner
 from bench.suites import suite as suites
+from bench import cli
 from bench.experiments import maze2d
 
 SUITE = "qrl_maze2d"
@@ -36,7 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 # ------------------------------------------------------------------------------------------------- the fake job
 def fake_resolve(algo, maze, profile, seed, overrides):
     """A stand-in for bench.core.config.resolve: a nested config, dotted overrides, unknown keys are errors."""
-    cfg = {"algo": algo, "maze": maze, "profile": profile, "seed": seed, "threads": 1,
+    cfg = {"suite": SUITE, "method": algo, "column": maze, "profile": profile, "seed": seed, "threads": 1,
            "train": {"steps": {"paper": 1000, "quick": 100, "smoke": 10}[profile], "batch_size": 8},
            "eval": {"protocols": ["single_goal", "multi_goal"], "episodes": 4},
            "fake": {"marker_dir": "", "sleep": 0.0, "offset": 0.0}}
@@ -69,28 +70,29 @@ def fake_job(cfg: dict, record_path: str) -> dict:
     import torch
 
     marker = Path(cfg["fake"]["marker_dir"])
-    key = f"{cfg['algo']}/{cfg['maze']}/seed{cfg['seed']}"
+    key = f"{cfg['method']}/{cfg['column']}/seed{cfg['seed']}"
     with open(marker / "calls.log", "a") as f:
         f.write(key + "\n")
     time.sleep(float(cfg["fake"]["sleep"]))
-    if (marker / f"crash-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists():
+    if (marker / f"crash-{cfg['method']}-{cfg['column']}-{cfg['seed']}").exists():
         raise RuntimeError("simulated crash")
-    if (marker / f"damaged-data-{cfg['maze']}").exists():
-        raise ArtifactError(f"dataset of {cfg['maze']} does not match its manifest; rebuild it with: make data")
+    if (marker / f"damaged-data-{cfg['column']}").exists():
+        raise ArtifactError(f"dataset of {cfg['column']} does not match its manifest; rebuild it with: make data")
     t0 = time.time()
     status, failure, metrics = "ok", None, {}
-    resumed = 50 if (marker / f"resumed-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists() else 0
-    if (marker / f"nan-{cfg['algo']}-{cfg['maze']}-{cfg['seed']}").exists():
-        status, failure = "failed", {"step": 7, "reason": "loss_bc is nan"}
+    resumed = 50 if (marker / f"resumed-{cfg['method']}-{cfg['column']}-{cfg['seed']}").exists() else 0
+    if (marker / f"nan-{cfg['method']}-{cfg['column']}-{cfg['seed']}").exists():
+        status, failure = "failed", {"step": 7, "reason": "loss_bc is nan", "cause": "run"}
     else:
         for proto in cfg["eval"]["protocols"]:
-            s = fake_score(cfg["algo"], cfg["maze"], cfg["seed"], proto, cfg["fake"]["offset"])
+            s = fake_score(cfg["method"], cfg["column"], cfg["seed"], proto, cfg["fake"]["offset"])
             metrics[proto] = {"normalized_d4rl": s, "normalized_d4rl_se": 1.0, "normalized_local": s * 0.8,
                               "return": s * 1.5, "episodes": 4, "episode_returns": [s * 1.5] * 4}
     curve = [{"step": st, "loss_bc": 1.0 / (1 + st),
-              **{f"eval/{p}/normalized_d4rl": fake_score(cfg["algo"], cfg["maze"], cfg["seed"], p) * st / 100
+              **{f"eval/{p}/normalized_d4rl": fake_score(cfg["method"], cfg["column"], cfg["seed"], p) * st / 100
                  for p in cfg["eval"]["protocols"]}} for st in (0, 50, 100)]
-    rec = {"schema": suites.current_schema(), "status": status, "algo": cfg["algo"], "maze": cfg["maze"],
+    rec = {"schema": suites.current_schema(), "status": status, "suite": cfg["suite"], "method": cfg["method"],
+           "column": cfg["column"],
            "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "metrics": metrics, "curve": curve, "failure": failure,
            "versions": {"torch": torch.__version__}, "device": "cpu", "threads": torch.get_num_threads(),
            "config_hash": "bench.experiments.maze2d's own", "cfg_threads": cfg["threads"],
@@ -102,7 +104,8 @@ def fake_job(cfg: dict, record_path: str) -> dict:
 FAKE = runner.Backend(resolve=fake_resolve, job="tests.test_runner:fake_job",
                       implemented=lambda algo: (bool(algo), "" if algo else "not implemented (null)"),
                       prepare=lambda specs, console: None,
-                      deviations=lambda algo: [{"value": f"{algo} value", "paper": "paper value", "why": "a test"}])
+                      deviations=lambda algo: [{"value": f"{algo} value", "paper": "paper value", "why": "a test"}],
+                      differences=[{"value": "fake setting", "paper": "paper setting", "why": "a test"}])
 
 
 def calls(marker: Path) -> list[str]:
@@ -128,7 +131,7 @@ def records_on_disk(tmp_path: Path) -> dict[str, dict]:
     out = {}
     for p in (tmp_path / "results" / "runs" / SUITE).rglob("*.json"):
         rec = json.loads(p.read_text())
-        out[f"{rec['algo']}/{rec['maze']}/seed{rec['seed']}"] = rec
+        out[f"{rec['method']}/{rec['column']}/seed{rec['seed']}"] = rec
     return out
 
 
@@ -140,7 +143,7 @@ def test_suite_matches_the_seed_table():
     seed = pd.read_csv(REPO / "bench" / "report" / "data" / "seed_qrl_maze2d.csv")
     displays = {m["display"]: m for m in suite["methods"]}
     assert set(seed["method"]) <= set(displays)
-    assert set(seed["maze"]) == set(suite["mazes"]) == {"umaze", "medium", "large"}
+    assert set(seed["maze"]) == set(suite["columns"]) == {"umaze", "medium", "large"}
     assert set(seed["setting"]) == {s["name"] for s in suite["settings"]}
     for (setting, method), _ in seed.groupby(["setting", "method"]):
         assert setting in displays[method]["settings"], (setting, method)
@@ -149,7 +152,7 @@ def test_suite_matches_the_seed_table():
         if name != "GCBC":
             assert set(m["settings"]) == set(seed[seed["method"] == name]["setting"]), name
     assert displays["MSG (#critic=64)"]["settings"] == ["single-goal"]
-    assert {m["algo"] for m in suite["methods"]} == {"qrl", "crl", "msg", "msg_her", "mppi", "mppi_qrl",
+    assert {m["method"] for m in suite["methods"]} == {"qrl", "crl", "msg", "msg_her", "mppi", "mppi_qrl",
                                                    "diffuser", "diffuser_qrl", "diffuser_controller", "gcbc"}
     assert suites.method_protocols(suite, displays["MSG (#critic=64)"]) == ["single_goal"]
     assert suites.method_protocols(suite, displays["QRL"]) == ["single_goal", "multi_goal"]
@@ -173,7 +176,7 @@ def test_parse_seeds():
 
 @pytest.mark.parametrize("flag", ["--jobs", "--threads"])
 def test_jobs_or_threads_below_one_are_refused_not_coerced(tmp_path, flag):
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", flag, "0")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1", flag, "0")
     c = quiet()
     assert runner.main(args, backend=FAKE, console=c) == 2
     err = c.file.getvalue()
@@ -184,7 +187,7 @@ def test_jobs_or_threads_below_one_are_refused_not_coerced(tmp_path, flag):
 def test_a_run_that_resumed_says_so(tmp_path):
     (tmp_path / "resumed-gcbc-umaze-0").touch()
     c = quiet()
-    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1",
+    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1",
                                   "--executor", "serial"), backend=FAKE, console=c) == 0
     assert "resumed at step 50" in c.file.getvalue()
 
@@ -193,12 +196,12 @@ def test_a_run_that_resumed_says_so(tmp_path):
     ("--suite", "nope", "qrl_maze2d"),
     ("--profile", "huge", "paper, quick, smoke"),
     ("--methods", "dqn", "gcbc"),
-    ("--mazes", "giant", "umaze, medium, large"),
+    ("--columns", "giant", "umaze, medium, large"),
     ("--set", "train.stepz=3", "steps"),
 ])
 def test_unknown_choices_name_the_valid_ones(tmp_path, flag, value, needle):
     args = sweep_args(tmp_path)
-    setattr(args, {"--suite": "suite", "--profile": "profile", "--methods": "methods", "--mazes": "mazes",
+    setattr(args, {"--suite": "suite", "--profile": "profile", "--methods": "methods", "--columns": "columns",
                    "--set": "overrides"}[flag], [value] if flag == "--set" else value)
     c = quiet()
     assert runner.main(args, backend=FAKE, console=c) == 2
@@ -218,32 +221,28 @@ def test_plan_resources():
 def test_not_implemented_methods_are_listed_not_run(tmp_path):
     c = quiet()
     backend = dataclasses.replace(FAKE, implemented=lambda a: (a == "gcbc", "not implemented (ModuleNotFoundError)"))
-    res = runner.sweep(SUITE, "smoke", seeds="1", mazes="umaze", overrides=[f"fake.marker_dir={tmp_path}"],
-                       results_dir=str(tmp_path / "results"), backend=backend, console=c, progress=False,
-                       report=False)
+    res = runner.sweep(SUITE, "smoke", seeds="1", columns="umaze", overrides=[f"fake.marker_dir={tmp_path}"],
+                       results_dir=str(tmp_path / "results"), backend=backend, console=c, progress=False)
     names = [n for n, _ in res.not_implemented]
     assert "QRL" in names and "Diffuser" in names and "GCBC" not in names
     assert len(names) == len(suites.load_suite(SUITE)["methods"]) - 1
     assert calls(tmp_path) == ["gcbc/umaze/seed0"]
 
 
-def test_default_implemented_uses_the_algorithm_registry():
-    ok, reason = maze2d.implemented(None)
-    assert not ok and "not implemented" in reason
-    import algos
+def test_a_backend_serves_the_registrys_methods_of_its_suite():
+    from algos import registry
 
-    for name in algos.ALGORITHMS:
-        ok, reason = maze2d.implemented(name)
-        try:
-            algos.get(name)
-            assert ok
-        except ImportError:
-            assert not ok and "not implemented" in reason
+    backend = runner.suite_backend(suites.load_suite(SUITE))
+    assert all(backend.implemented(name)[0] for name in registry.of_suite(SUITE))
+    ok, reason = backend.implemented("vip_rwr")  # a method of another table
+    assert not ok and "not implemented" in reason and "qrl_maze2d" in reason
+    ok, reason = backend.implemented("nope")
+    assert not ok and "valid: qrl, crl" in reason
 
 
 # ------------------------------------------------------------------------------------------------- mechanics
 def test_sweep_writes_records_and_skips_finished_runs(tmp_path):
-    args = sweep_args(tmp_path, "--methods", "gcbc,msg", "--mazes", "umaze,large", "--seeds", "2", "--jobs", "2")
+    args = sweep_args(tmp_path, "--methods", "gcbc,msg", "--columns", "umaze,large", "--seeds", "2", "--jobs", "2")
     c = quiet()
     assert runner.main(args, backend=FAKE, console=c) == 0
     assert "2 jobs x 1 threads" in console_text(c) and "[8/8] " in console_text(c)   # one log line per run
@@ -255,7 +254,7 @@ def test_sweep_writes_records_and_skips_finished_runs(tmp_path):
         assert rec["config_hash"] == "bench.experiments.maze2d's own"       # the job's own key is left alone
         assert rec["runner"]["suite"] == SUITE and rec["runner"]["overrides"] == [f"fake.marker_dir={tmp_path}"]
         assert rec["threads"] == 1  # 2 jobs x 1 thread on this machine, set inside the job
-        expected = ["single_goal"] if rec["algo"] == "msg" else ["single_goal", "multi_goal"]
+        expected = ["single_goal"] if rec["method"] == "msg" else ["single_goal", "multi_goal"]
         assert rec["config"]["eval"]["protocols"] == expected and sorted(rec["metrics"]) == sorted(expected)
         assert "sweep --suite qrl_maze2d" in rec["runner"]["command"]
     path = suites.record_path(tmp_path / "results", SUITE, "gcbc", "large", "smoke", 1)
@@ -269,20 +268,20 @@ def test_sweep_writes_records_and_skips_finished_runs(tmp_path):
     assert "8 already done, 0 to run" in console_text(c)
     # --fresh (make bench FRESH=1): every run again; the finished records are moved aside, not deleted
     c = quiet()
-    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc,msg", "--mazes", "umaze,large", "--seeds", "2",
+    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc,msg", "--columns", "umaze,large", "--seeds", "2",
                                   "--jobs", "2", "--fresh"), backend=FAKE, console=c) == 0
     assert len(calls(tmp_path)) == 16 and len(records_on_disk(tmp_path)) == 8
     assert len(list((tmp_path / "results").rglob("*.superseded-*"))) == 8
 
 
 def test_threads_override_reaches_the_job(tmp_path):
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--threads", "2")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1", "--threads", "2")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
     (rec,) = records_on_disk(tmp_path).values()
     assert rec["threads"] == 2 and rec["runner"]["threads"] == 2 and rec["cfg_threads"] == 2
     # threads are how a run executes, not what it computes: a rerun with other threads skips it
     c = quiet()
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--threads", "1")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1", "--threads", "1")
     assert runner.main(args, backend=FAKE, console=c) == 0 and len(calls(tmp_path)) == 1
     assert "1 already done" in console_text(c)
 
@@ -290,12 +289,12 @@ def test_threads_override_reaches_the_job(tmp_path):
 def test_failed_runs_are_kept_and_retried_only_on_request(tmp_path):
     (tmp_path / "crash-gcbc-umaze-1").touch()   # the job raises
     (tmp_path / "nan-gcbc-medium-0").touch()    # the job writes its own failed record
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "2", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze,medium", "--seeds", "2", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 1
     recs = records_on_disk(tmp_path)
     assert recs["gcbc/umaze/seed1"]["status"] == "failed"
     assert "simulated crash" in recs["gcbc/umaze/seed1"]["failure"]["reason"]
-    assert recs["gcbc/medium/seed0"]["failure"] == {"step": 7, "reason": "loss_bc is nan"}
+    assert recs["gcbc/medium/seed0"]["failure"] == {"step": 7, "reason": "loss_bc is nan", "cause": "run"}
     assert recs["gcbc/umaze/seed0"]["status"] == "ok"
     n = len(calls(tmp_path))
     c = quiet()
@@ -303,7 +302,7 @@ def test_failed_runs_are_kept_and_retried_only_on_request(tmp_path):
     assert len(calls(tmp_path)) == n and "--retry-failed" in console_text(c)
     (tmp_path / "crash-gcbc-umaze-1").unlink()
     (tmp_path / "nan-gcbc-medium-0").unlink()
-    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "2",
+    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze,medium", "--seeds", "2",
                                   "--retry-failed", "--executor", "serial"), backend=FAKE, console=quiet()) == 0
     assert sorted(calls(tmp_path)[n:]) == ["gcbc/medium/seed0", "gcbc/umaze/seed1"]
     assert all(r["status"] == "ok" for r in records_on_disk(tmp_path).values())
@@ -312,7 +311,7 @@ def test_failed_runs_are_kept_and_retried_only_on_request(tmp_path):
 def test_a_failed_run_whose_cause_is_gone_reruns_without_a_flag(tmp_path, monkeypatch):
     (tmp_path / "damaged-data-umaze").touch()   # an input fault: ArtifactError
     (tmp_path / "crash-gcbc-medium-0").touch()  # a fault of the run itself
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "1", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze,medium", "--seeds", "1", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 1
     recs = records_on_disk(tmp_path)
     assert recs["gcbc/umaze/seed0"]["failure"]["cause"] == "inputs"
@@ -338,17 +337,23 @@ def test_a_failed_run_whose_cause_is_gone_reruns_without_a_flag(tmp_path, monkey
     assert calls(tmp_path)[4:] == ["gcbc/medium/seed0"] and "the code changed since it failed" in console_text(c)
 
 
-def test_old_failed_records_are_read_by_their_reason():
-    assert suites.failure_cause({"failure": {"reason": "ArtifactError: dataset x is incomplete"}}) == "inputs"
-    assert suites.failure_cause({"failure": {"reason": "executor: BrokenProcessPool: died"}}) == "process"
-    assert suites.failure_cause({"failure": {"step": 7, "reason": "loss_bc is nan"}}) == "run"
+def test_a_failures_cause_is_its_records_and_old_records_get_theirs_from_the_migration():
+    from bench.core.migrate import migrate_record
+
+    assert suites.failure_cause({"failure": {"reason": "ArtifactError: dataset x is incomplete"}}) == "run"  # no sniffing
+    assert suites.failure_cause({"failure": {"reason": "x", "cause": "inputs"}}) == "inputs"
+    for reason, cause in (("ArtifactError: dataset x is incomplete", "inputs"), ("executor: BrokenProcessPool: died",
+                          "process"), ("loss_bc is nan", "run")):
+        old = {"schema": 2, "status": "failed", "algo": "gcbc", "maze": "umaze", "config": {"algo": "gcbc", "maze":
+               "umaze", "dataset": {"root": None}}, "failure": {"step": 7, "reason": reason}}
+        assert suites.failure_cause(migrate_record(old)) == cause
     rerun, why = suites.failed_verdict({"failure": {"phase": "train", "step": 7, "reason": "loss_bc is nan"},
                                         "runner": {"code": "abc"}}, "abc")
     assert not rerun and why == "failed at train step 7: loss_bc is nan"
 
 
 def test_partial_and_foreign_records_are_rerun(tmp_path):
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "3", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "3", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
     root = tmp_path / "results"
     p0 = suites.record_path(root, SUITE, "gcbc", "umaze", "smoke", 0)
@@ -363,7 +368,7 @@ def test_partial_and_foreign_records_are_rerun(tmp_path):
 
 
 def test_schema_mismatch_is_reported_and_not_mixed_in(tmp_path):
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "2", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
     p = suites.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 1)
     old = json.loads(p.read_text())
@@ -371,9 +376,9 @@ def test_schema_mismatch_is_reported_and_not_mixed_in(tmp_path):
     p.write_text(json.dumps(old))
     assert suites.classify_record(p, old["config_hash"])[0] == "schema"
     c = quiet()
-    res = runner.sweep(SUITE, "smoke", seeds="2", methods="gcbc", mazes="umaze",
+    res = runner.sweep(SUITE, "smoke", seeds="2", methods="gcbc", columns="umaze",
                        overrides=[f"fake.marker_dir={tmp_path}"], results_dir=str(tmp_path / "results"),
-                       backend=FAKE, console=c, progress=False, report=False, executor="serial")
+                       backend=FAKE, console=c, progress=False, executor="serial")
     assert res.schema_mismatch == [("gcbc/umaze/seed1", 0)] and res.ran == 1 and res.skipped == 1
     assert "schema 0" in console_text(c)
     kept = list(p.parent.glob(p.name + ".superseded-*"))
@@ -382,9 +387,9 @@ def test_schema_mismatch_is_reported_and_not_mixed_in(tmp_path):
 
 
 def test_changed_config_supersedes_old_records(tmp_path):
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--executor", "serial")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1", "--executor", "serial")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
-    args2 = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "1", "--set", "fake.offset=7",
+    args2 = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1", "--set", "fake.offset=7",
                       "--executor", "serial")
     assert runner.main(args2, backend=FAKE, console=quiet()) == 0
     assert len(calls(tmp_path)) == 2
@@ -414,7 +419,7 @@ class VirtualClockExecutor(executors.Executor):
         handles = []
         for spec in specs:
             handle = _VirtualJob(spec, fn)
-            self.finish_at[id(handle)] = self.now + self.durations[spec.algo]
+            self.finish_at[id(handle)] = self.now + self.durations[spec.method]
             self.log.append((self.now, "start", spec.key))
             handles.append(handle)
         return handles
@@ -441,7 +446,7 @@ def test_a_dependent_run_starts_when_its_dependency_ends_not_when_every_run_has(
     """QRL (3 ticks) and GCBC (10 ticks) train side by side; MPPI with QRL value (needs QRL) takes the worker QRL
     frees at tick 3 instead of waiting for GCBC: the sweep ends at tick 10, where rounds of runs would end at 13."""
     specs = _plan(tmp_path, "gcbc,mppi_qrl")
-    assert [s.algo for s in specs] == ["gcbc", "qrl", "mppi_qrl"]
+    assert [s.method for s in specs] == ["gcbc", "qrl", "mppi_qrl"]
     clock = VirtualClockExecutor({"gcbc": 10, "qrl": 3, "mppi_qrl": 3})
     results = runner.run_specs(specs, clock)
     assert clock.log[:3] == [(0, "start", "qrl/umaze/seed0"), (0, "start", "gcbc/umaze/seed0"),
@@ -467,7 +472,7 @@ def test_a_run_whose_dependency_failed_is_not_run_and_neither_are_the_runs_after
 
 def test_runs_that_others_wait_on_are_started_first(tmp_path):
     specs = _plan(tmp_path, "gcbc,diffuser_controller,diffuser_qrl", seeds=(0, 1))
-    assert [s.algo for s in specs] == ["gcbc"] * 2 + ["diffuser"] * 2 + ["diffuser_controller"] * 2 + [
+    assert [s.method for s in specs] == ["gcbc"] * 2 + ["diffuser"] * 2 + ["diffuser_controller"] * 2 + [
         "qrl"] * 2 + ["diffuser_qrl"] * 2
     # Diffuser unlocks two runs per seed, QRL one; the rest keep their planned order
     assert [s.key for s in runner.dependents_first(specs)] == [
@@ -477,7 +482,8 @@ def test_runs_that_others_wait_on_are_started_first(tmp_path):
 
 def test_the_estimate_goes_by_finished_records_of_the_same_method_column_and_profile(tmp_path):
     specs = _plan(tmp_path, "gcbc,qrl", seeds=(0, 1, 2))
-    assert runner.estimate_line(specs, 2).startswith("estimate: none")
+    seconds, line = runner.estimate(specs, 2)
+    assert seconds is None and line.startswith("estimate: none")
 
     def finished(algo, seed, wall, suffix=""):
         path = Path(suites.record_path(tmp_path / "results", SUITE, algo, "umaze", "smoke", seed))
@@ -489,7 +495,8 @@ def test_the_estimate_goes_by_finished_records_of_the_same_method_column_and_pro
     partial = Path(suites.record_path(tmp_path / "results", SUITE, "qrl", "umaze", "smoke", 0))
     partial.parent.mkdir(parents=True, exist_ok=True)
     partial.write_text("{partial")  # unreadable: not counted
-    line = runner.estimate_line(specs, 2)
+    seconds, line = runner.estimate(specs, 2)
+    assert seconds == 1800.0  # what the live display's ETA starts from
     # three gcbc runs at the median 900 s on two workers: 1,800 s of wall time, 2,700 s of run time
     assert "about 30 min of wall time on 2 worker(s) (45 min of run time)" in line
     assert "for 3 of the 6 runs; 3 without any (e.g. qrl/umaze/seed0) not counted" in line
@@ -498,18 +505,18 @@ def test_the_estimate_goes_by_finished_records_of_the_same_method_column_and_pro
 def test_heavier_runs_start_first_among_equals_and_a_bad_weight_is_refused(tmp_path):
     specs = _plan(tmp_path, "gcbc,diffuser_controller,diffuser_qrl", seeds=(0,))
     weights = {"gcbc": 3.0, "qrl": 5.0, "diffuser_controller": 2.0}
-    specs = [dataclasses.replace(s, weight=weights.get(s.algo, 1.0)) for s in specs]
+    specs = [dataclasses.replace(s, weight=weights.get(s.method, 1.0)) for s in specs]
     # dependency rank first (diffuser unlocks two runs, qrl one), then weight: gcbc before diffuser_controller
-    assert [s.algo for s in runner.dependents_first(specs)] == [
+    assert [s.method for s in runner.dependents_first(specs)] == [
         "diffuser", "qrl", "gcbc", "diffuser_controller", "diffuser_qrl"]
     for bad in (0, -1, "heavy", True):
         with pytest.raises(runner.UsageError, match="schedule_weight"):
-            runner.schedule_weight({"algo": "gcbc", "display": "GCBC", "schedule_weight": bad})
+            runner.schedule_weight({"method": "gcbc", "display": "GCBC", "schedule_weight": bad})
     assert runner.schedule_weight({"display": "GCBC"}) == 1.0
 
 
 def test_interrupt_halfway_then_resume_without_redoing_finished_runs(tmp_path):
-    args = sweep_args(tmp_path, "--methods", "gcbc,qrl", "--mazes", "umaze,medium", "--seeds", "2", "--jobs", "2",
+    args = sweep_args(tmp_path, "--methods", "gcbc,qrl", "--columns", "umaze,medium", "--seeds", "2", "--jobs", "2",
                       "--set", "fake.sleep=0.3")
     seen = []
 
@@ -548,7 +555,7 @@ def test_workers_of_a_killed_sweep_stop_instead_of_finishing_their_runs(tmp_path
     """Only the sweep process is signalled (kill PID, not the process group): its pool workers notice they are
     orphaned and exit, so no run goes on for no one and no late record lands over the next sweep's."""
     argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
-            "--no-report", "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "1", "--jobs", "2",
+            "--no-report", "--methods", "gcbc", "--columns", "umaze,medium", "--seeds", "1", "--jobs", "2",
             "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=20.0"]
     proc = subprocess.Popen([sys.executable, "-c", FAKE_SWEEP_PROCESS, *argv], cwd=REPO, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -590,7 +597,7 @@ def _state(pid: int) -> str:
 def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
     """Ctrl-C (SIGINT to the process group) in a real `sweep` process with the local pool; then resume."""
     argv = ["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"), "--no-progress",
-            "--no-report", "--methods", "gcbc", "--mazes", "umaze,medium,large", "--seeds", "2", "--jobs", "2",
+            "--no-report", "--methods", "gcbc", "--columns", "umaze,medium,large", "--seeds", "2", "--jobs", "2",
             "--set", f"fake.marker_dir={tmp_path}", "--set", "fake.sleep=2.0"]  # a wide window: the signal must
     # land while runs are in flight even on a loaded machine (with 0.5 s the whole sweep once finished first)
     proc = subprocess.Popen([sys.executable, "-c", FAKE_SWEEP_PROCESS, *argv], cwd=REPO, start_new_session=True,
@@ -616,7 +623,7 @@ def test_sigint_to_a_real_sweep_process_then_resume(tmp_path):
 
 
 def test_execute_writes_a_failed_record_when_the_job_cannot_import(tmp_path):
-    spec = runner.RunSpec(suite=SUITE, method="GCBC", algo="gcbc", maze="umaze", profile="smoke", seed=0,
+    spec = runner.RunSpec(suite=SUITE, display="GCBC", method="gcbc", column="umaze", profile="smoke", seed=0,
                           protocols=["single_goal"], overrides=[], cfg={"a": 1}, config_hash="h",
                           record_path=str(tmp_path / "r.json"), job="nonexistent.module:run")
     summary = runner.execute(spec)
@@ -629,11 +636,11 @@ def test_the_plan_records_each_methods_rows_and_the_settings_differences(tmp_pat
     suite = suites.load_suite(SUITE)
     plan = runner.build_plan(suite, "quick", [0], suite["methods"][:2], ["umaze"], [], str(tmp_path), FAKE)
     for spec in plan.specs:
-        assert spec.runner_meta["deviations"] == [{"value": f"{spec.algo} value", "paper": "paper value",
+        assert spec.runner_meta["deviations"] == [{"value": f"{spec.method} value", "paper": "paper value",
                                                    "why": "a test"}]
-        assert "setting_differences" not in spec.runner_meta  # the maze suite names no setting_notes
+        assert spec.runner_meta["setting_differences"] == FAKE.differences  # the backend's setting rows
     nav = suites.load_suite("plan2vec_navigation")
-    rows = runner.setting_differences(nav)
+    rows = runner.suite_backend(nav).differences
     assert rows and deviations.is_rows(rows) and any("StreetLearn" in r["paper"] for r in rows)
     plan = runner.build_plan(nav, "quick", [0], nav["methods"][:1], ["tiny"], [], str(tmp_path),
                              runner.Backend.of_module("bench.experiments.nav"))
@@ -643,7 +650,7 @@ def test_the_plan_records_each_methods_rows_and_the_settings_differences(tmp_pat
 # ------------------------------------------------------------------------------------------------- executors
 @pytest.mark.slow  # the real job through submitit-local (fast) covers this executor
 def test_submitit_local_executor_runs_the_fake_job(tmp_path):
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze", "--seeds", "2", "--executor",
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "2", "--executor",
                       "submitit-local")
     assert runner.main(args, backend=FAKE, console=quiet()) == 0
     recs = records_on_disk(tmp_path)
@@ -682,7 +689,7 @@ def local_ray():
 @pytest.mark.slow  # starting Ray twice (here and in the real-job test) costs a minute; the real job covers it
 def test_ray_executor_runs_the_fake_job(tmp_path, local_ray):
     (tmp_path / "crash-gcbc-medium-0").touch()
-    args = sweep_args(tmp_path, "--methods", "gcbc", "--mazes", "umaze,medium", "--seeds", "1", "--executor", "ray")
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze,medium", "--seeds", "1", "--executor", "ray")
     assert runner.main(args, backend=FAKE, console=quiet()) == 1
     recs = records_on_disk(tmp_path)
     assert recs["gcbc/umaze/seed0"]["status"] == "ok" and recs["gcbc/umaze/seed0"]["threads"] == 1
@@ -702,13 +709,13 @@ real = pytest.mark.skipif(not _real_job_available(), reason="bench.experiments.m
 def _real_args(tmp_path: Path, datasets_root: Path, *extra: str) -> argparse.Namespace:
     parser = runner.add_arguments(argparse.ArgumentParser())
     return parser.parse_args(["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"),
-                              "--no-progress", "--methods", "gcbc", "--mazes", "umaze",
+                              "--no-progress", "--methods", "gcbc", "--columns", "umaze",
                               "--set", f"dataset.root={datasets_root}", *extra])
 
 
 def _check_real_record(rec: dict, threads: int = 1) -> None:
     assert rec["status"] == "ok", rec.get("failure")
-    assert rec["schema"] == suites.current_schema() and rec["algo"] == "gcbc" and rec["profile"] == "smoke"
+    assert rec["schema"] == suites.current_schema() and rec["method"] == "gcbc" and rec["profile"] == "smoke"
     assert sorted(rec["metrics"]) == ["multi_goal", "single_goal"]
     for proto in ("single_goal", "multi_goal"):
         m = rec["metrics"][proto]
@@ -725,7 +732,7 @@ def _check_real_record(rec: dict, threads: int = 1) -> None:
 def test_real_job_through_submitit_local(tmp_path, umaze_name, datasets_root):
     """The real tiny job (gcbc, smoke) through submitit's LocalExecutor, then the report; a rerun skips it."""
     args = _real_args(tmp_path, datasets_root, "--seeds", "1", "--executor", "submitit-local")
-    assert runner.main(args, console=quiet()) == 0
+    assert cli.sweep_then_report(args, console=quiet()) == 0
     (rec,) = records_on_disk(tmp_path).values()
     _check_real_record(rec)
     md = (tmp_path / "results" / f"{SUITE}.md").read_text()
@@ -748,9 +755,9 @@ def test_real_sweep_local_pool_two_methods_and_report(tmp_path, umaze_name, data
     """gcbc and qrl (smoke) x 2 seeds on the local pool (2 jobs x 1 thread), then the full report."""
     parser = runner.add_arguments(argparse.ArgumentParser())
     args = parser.parse_args(["--suite", SUITE, "--profile", "smoke", "--results-dir", str(tmp_path / "results"),
-                              "--no-progress", "--methods", "gcbc,qrl", "--mazes", "umaze", "--seeds", "2",
+                              "--no-progress", "--methods", "gcbc,qrl", "--columns", "umaze", "--seeds", "2",
                               "--set", f"dataset.root={datasets_root}"])
-    assert runner.main(args, console=quiet()) == 0
+    assert cli.sweep_then_report(args, console=quiet()) == 0
     recs = records_on_disk(tmp_path)
     assert sorted(recs) == ["gcbc/umaze/seed0", "gcbc/umaze/seed1", "qrl/umaze/seed0", "qrl/umaze/seed1"]
     assert all(r["status"] == "ok" for r in recs.values())

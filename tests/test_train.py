@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-import algos
+from algos import registry
 from bench.experiments import maze2d
 from bench.tasks.maze2d import evaluate
 from bench.tasks.maze2d.mazes import get_maze
@@ -48,7 +48,7 @@ def test_checkpoint_resume_equals_uninterrupted_run(umaze_name, tmp_path, monkey
     overrides = ["train.steps=200", "train.checkpoint_every=50", "train.log_every=25", "eval.episodes=4"]
     reference = train.run(_cfg(overrides), tmp_path / "ref.json", quiet=True)
 
-    module, _ = algos.get("gcbc")
+    module = registry.get("gcbc").load()
     original = module.make_agent
 
     def interrupted_agent(*args, **kwargs):
@@ -74,7 +74,7 @@ def test_checkpoint_resume_equals_uninterrupted_run(umaze_name, tmp_path, monkey
 
 
 def test_nan_loss_marks_the_run_failed_and_keeps_existing_records(umaze_name, tmp_path, monkeypatch):
-    module, _ = algos.get("gcbc")
+    module = registry.get("gcbc").load()
     original = module.make_agent
 
     def poisoned_agent(*args, **kwargs):

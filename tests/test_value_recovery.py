@@ -180,10 +180,11 @@ def test_measures_of_the_exact_value_are_perfect_and_of_its_negation_are_not(mdp
                                     "mc_crl_quasimetric"])
 def test_every_readout_equals_the_critic_read_pair_by_pair(method):
     """The readouts' all-pairs forms (one IQE sort per source) against the critic evaluated on each pair."""
+    from algos import registry
     from bench.experiments import value_recovery
     torch.manual_seed(0)
-    module, profiles, make_agent, _ = value_recovery.METHODS[method]
-    agent = make_agent(getattr(module, profiles)["smoke"], 2, 3, "cpu")
+    spec = registry.get(method)
+    agent = spec.hook("make_value_agent")(spec.profile_table()["smoke"], 2, 3, "cpu")
     readout = value_recovery.readout(method, agent)
     s, g = torch.rand(6, 2) * 2 - 1, torch.rand(4, 2) * 2 - 1
     state, action = readout.distances(s, g)
@@ -211,7 +212,10 @@ def test_smoke_run_of_every_method_writes_a_record_and_the_report_draws_it(tmp_p
 
     monkeypatch.setenv("GCRL_DATASETS", str(tmp_path / "datasets"))
     mc_data.ensure("smoke", 0, quiet=True)
-    for method in vr.METHODS:
+    from algos import registry
+    from bench.suites.runner import deviations_of
+
+    for method in registry.of_suite(vr.SUITE):
         cfg = vr.resolve(method, "mountaincar", "smoke", 0, ["train.steps=10"])
         path = record_path(tmp_path, "value_recovery", method, "mountaincar", "smoke", 0)
         rec = vr.run(cfg, path, quiet=True)
@@ -220,7 +224,8 @@ def test_smoke_run_of_every_method_writes_a_record_and_the_report_draws_it(tmp_p
         assert -1 <= m["spearman"] <= 1 and 0 <= m["greedy_optimal"] <= 1 and m["pairs"] > 0
         assert len(rec["arrays"]["hilltop"]["learned"]) == 51 * 51
         assert rec["curve"][-1]["step"] == 10
-        rec["runner"] = {"deviations": vr.deviations(method), "setting_differences": vr.deviations_data.to_dicts(vr.DIFFERENCES)}
+        rec["runner"] = {"deviations": deviations_of(method),
+                         "setting_differences": vr.deviations_data.to_dicts(vr.DIFFERENCES)}
         path.write_text(json.dumps(rec))
     out = build.generate("value_recovery", tmp_path)
     text = out["markdown"].read_text()
@@ -233,7 +238,7 @@ def test_smoke_run_of_every_method_writes_a_record_and_the_report_draws_it(tmp_p
 def test_bad_input_is_one_line_before_any_work():
     from bench.experiments import value_recovery as vr
 
-    with pytest.raises(ValueError, match="unknown value-recovery method 'qrl'; valid: mc_qrl"):
+    with pytest.raises(ValueError, match="unknown method 'qrl' of suite value_recovery; valid: mc_qrl"):
         vr.resolve("qrl", "mountaincar", "quick")
     with pytest.raises(ValueError, match="column 'umaze'"):
         vr.resolve("mc_qrl", "umaze", "quick")

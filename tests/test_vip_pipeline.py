@@ -163,7 +163,7 @@ def test_corpus_is_disjoint_from_demos(smoke_root, tmp_path):
 
 
 def _check_recipe_counts(tasks):
-    assert vip_data.PROFILES["quick"]["demos"] == vip_data.PROFILES["paper"]["demos"]
+    assert vip_data.RECIPES["quick"]["demos"] == vip_data.RECIPES["paper"]["demos"]
     for task in tasks:
         chosen = vip_data.screen_demo_seeds(task, "quick")
         n = {k: len(v) for k, v in chosen.items()}
@@ -211,7 +211,7 @@ def test_resolve_methods_taus_and_errors():
     assert vip_train.resolve("r3m_bc", "push", "paper")["repr"]["l1_weight"] == pytest.approx(1e-5)
     cfg = vip_train.resolve("vip_rwr", "reach", "quick", 2, ["repr.steps=7", "policy.hidden=[64,64]"])
     assert cfg["repr"]["steps"] == 7 and cfg["policy"]["hidden"] == [64, 64] and cfg["seed"] == 2
-    with pytest.raises(ValueError, match="unknown VIP-table method 'vip_rl'.*vip_rwr.*scratch_bc"):
+    with pytest.raises(ValueError, match="unknown method 'vip_rl' of suite vip_offline_rl.*vip_rwr.*scratch_bc"):
         vip_train.resolve("vip_rl", "reach", "smoke")
     with pytest.raises(ValueError, match="unknown Fetch task 'drawer'.*reach.*slide"):
         vip_train.resolve("vip_rwr", "drawer", "smoke")
@@ -240,9 +240,12 @@ def test_smoke_end_to_end_run_writes_a_valid_record(smoke_root, tmp_path):
     on_disk = read_record(path)
     assert on_disk is not None and on_disk["status"] == "ok" and on_disk == json.loads(json.dumps(record))
     m = on_disk["metrics"]
-    assert m["rollouts"] == 2 and len(m["episode_success"]) == 2
-    assert 0.0 <= m["success"] <= 100.0 and m["success"] == pytest.approx(100.0 * np.mean(m["episode_success"]))
-    assert m["success_se"] >= 0.0 and m["repr"]["cached"] is False
+    goal = m["fixed_goal"]
+    assert goal["episodes"] == 2 and len(goal["episode_success"]) == 2
+    assert 0.0 <= goal["success"] <= 100.0 and goal["success"] == pytest.approx(100.0 * np.mean(goal["episode_success"]))
+    assert goal["success_se"] >= 0.0 and m["repr"]["cached"] is False
+    assert (on_disk["suite"], on_disk["method"], on_disk["column"]) == ("vip_offline_rl", "vip_rwr", "reach")
+    assert {"data_s", "repr_s", "policy_s", "eval_s"} <= set(on_disk["timing"])
     assert {p["phase"] for p in on_disk["curve"]} == {"repr", "policy"}
     assert all(np.isfinite(p["loss_vip"]) for p in on_disk["curve"] if p["phase"] == "repr")
     assert on_disk["config"]["method"] == "vip_rwr" and on_disk["wall_time_s"] > 0

@@ -22,6 +22,7 @@ from algos import vip as vip_algo
 from bench.core import deviations
 from bench.report import build as report
 from bench.report import tables
+from algos import registry
 from bench.suites import runner
 from bench.tasks.fetch import data as vip_data
 from bench.experiments import vip as vip_train
@@ -66,8 +67,7 @@ def quiet() -> Console:
 
 
 def sweep(tmp_path, **kw):
-    args = dict(seeds="2", results_dir=str(tmp_path / "results"), executor="serial", progress=False, report=False,
-                console=quiet())
+    args = dict(seeds="2", results_dir=str(tmp_path / "results"), executor="serial", progress=False, console=quiet())
     args.update(kw)
     return runner.sweep(SUITE, "smoke", **args)
 
@@ -75,41 +75,43 @@ def sweep(tmp_path, **kw):
 # ------------------------------------------------------------------------------------------------- suite + plan
 def test_suite_loads_and_matches_the_seed_table():
     suite = suites.load_suite(SUITE)
-    assert runner.suite_backend(suite) == runner.Backend.of_module("bench.experiments.vip")
-    assert suite["mazes"] == suite["tasks"] and set(suite["tasks"]) == set(vip_data.TASK_NAMES)
+    assert runner.suite_backend(suite).job == "bench.experiments.vip:run"
+    assert set(suite["columns"]) == set(vip_data.TASK_NAMES)
     assert suite["column_noun"] == "task" and suite["metric"] == "success"
-    assert [m["algo"] for m in suite["methods"]] == list(vip_train.METHODS)
-    for m in suite["methods"]:  # each row is the seed's row vip_train.TABLE_NAMES names
-        name, pretraining = vip_train.TABLE_NAMES[m["algo"]]
-        assert m["seed_row"] == {"method": name, "pretraining": pretraining} and m["group"] == pretraining
+    assert [m["method"] for m in suite["methods"]] == list(registry.of_suite(SUITE))
+    for m in suite["methods"]:  # each row is the seed's row: its name there, and the registry's recipe's source
+        recipe = registry.get(m["method"]).representation
+        pretraining = {"corpus": "pre-trained", "demos": "in-domain", "none": "none"}[recipe.source]
+        assert m["seed_row"]["pretraining"] == pretraining and m["group"] == pretraining
+        assert m["seed_row"]["method"] == m["display"].replace("In-Domain ", "")
     layout = suite["seed_table_layout"]
     assert layout["names"][vip_data.FAILURE_TASK] == "CloseDrawer"  # the task with failure demos, as in the seed
     seed = tables.load_seed_table(suite)
-    assert len(seed) == 28 and set(seed["maze"]) == set(suite["tasks"])
+    assert len(seed) == 28 and set(seed["maze"]) == set(suite["columns"])
     assert set(seed["method"]) == {m["display"] for m in suite["methods"]}
     assert tables.seed_value(seed, "fixed-goal", "slide", "R3M-RWR") == (80.0, 40.0)
     assert tables.seed_value(seed, "fixed-goal", "push", "In-Domain VIP-RWR") == (0.0, 0.0)
-    assert tables.seed_average(seed, "fixed-goal", suite["tasks"], "VIP-RWR") == pytest.approx(85.0)
+    assert tables.seed_average(seed, "fixed-goal", suite["columns"], "VIP-RWR") == pytest.approx(85.0)
     # the maze suite keeps its own shape
     maze = suites.load_suite("qrl_maze2d")
-    assert maze["column_noun"] == "maze" and runner.suite_backend(maze) == runner.Backend.of_module("bench.experiments.maze2d")
+    assert maze["column_noun"] == "maze" and runner.suite_backend(maze).job == "bench.experiments.maze2d:run"
 
 
 def test_plan_is_methods_x_tasks_x_seeds_with_the_record_layout(tmp_path):
     suite = suites.load_suite(SUITE)
-    plan = runner.build_plan(suite, "quick", [0, 1, 2], suite["methods"], suite["mazes"], [], str(tmp_path),
+    plan = runner.build_plan(suite, "quick", [0, 1, 2], suite["methods"], suite["columns"], [], str(tmp_path),
                              runner.Backend.of_module("bench.experiments.vip"))
     assert not plan.not_implemented and len(plan.specs) == 7 * 4 * 3
     assert len({s.record_path for s in plan.specs}) == 84
     for s in plan.specs:
-        assert s.record_path == str(tmp_path / "runs" / SUITE / s.algo / s.maze / f"quick-seed{s.seed}.json")
-        assert s.cfg["method"] == s.algo and s.cfg["task"] == s.maze and s.cfg["seed"] == s.seed
+        assert s.record_path == str(tmp_path / "runs" / SUITE / s.method / s.column / f"quick-seed{s.seed}.json")
+        assert s.cfg["method"] == s.method and s.cfg["column"] == s.column and s.cfg["seed"] == s.seed
         assert s.config_hash == config_hash(s.cfg) and s.cfg["eval"]["protocols"] == ["fixed_goal"]
         assert s.job == "bench.experiments.vip:run"
-        module = r3m_algo if s.algo.startswith("r3m") else vip_algo
-        assert s.runner_meta["deviations"] == deviations.to_dicts(module.DEVIATIONS[s.algo])  # recorded with the run
+        module = r3m_algo if s.method.startswith("r3m") else vip_algo
+        assert s.runner_meta["deviations"] == deviations.to_dicts(module.DEVIATIONS[s.method])  # recorded with the run
         assert s.runner_meta["setting_differences"] == deviations.to_dicts(vip_train.DIFFERENCES)
-    steps = {s.algo: s.cfg["repr"]["steps"] for s in plan.specs}
+    steps = {s.method: s.cfg["repr"]["steps"] for s in plan.specs}
     assert steps["vip_rwr"] == steps["r3m_bc"] == 4000 and steps["indomain_vip_bc"] == 2000  # quick budget
     assert all("indomain_steps" not in s.cfg["repr"] for s in plan.specs)
     paper = vip_train.resolve("indomain_vip_rwr", "reach", "paper")["repr"]["steps"]
@@ -119,33 +121,31 @@ def test_plan_is_methods_x_tasks_x_seeds_with_the_record_layout(tmp_path):
 # ------------------------------------------------------------------------------------------------- sweeps
 def test_sweep_writes_records_and_a_rerun_skips_them(tmp_path, fake_pieces):
     runs, ensured = fake_pieces
-    res = sweep(tmp_path, methods="vip_rwr,In-Domain VIP-BC", mazes="slide,reach")
+    res = sweep(tmp_path, methods="vip_rwr,In-Domain VIP-BC", columns="slide,reach")
     assert (res.planned, res.ran, res.ok, res.skipped) == (8, 8, 8, 0)
     assert sorted(runs) == sorted(f"{m}/{t}/seed{k}" for m in ("vip_rwr", "indomain_vip_bc")
                                   for t in ("slide", "reach") for k in (0, 1))
     assert len(ensured) == 1 and ensured[0][0] == ("smoke", 0) and ensured[0][1]["tasks"] == ("reach", "slide")
     path = tmp_path / "results" / "runs" / SUITE / "indomain_vip_bc" / "reach" / "smoke-seed1.json"
     rec = json.loads(path.read_text())
-    assert rec["status"] == "ok" and (rec["algo"], rec["maze"], rec["method"], rec["task"]) == (
-        "indomain_vip_bc", "reach", "indomain_vip_bc", "reach")
+    assert rec["status"] == "ok" and (rec["suite"], rec["method"], rec["column"]) == (SUITE, "indomain_vip_bc", "reach")
     k = fake_successes("indomain_vip_bc", "reach", 1)
     assert rec["metrics"]["fixed_goal"] == {"success": 10.0 * k, "success_se": pytest.approx(
-        100 * np.sqrt(k / 10 * (1 - k / 10) / 10)), "episodes": 10}
-    assert rec["metrics"]["success"] == 10.0 * k  # the flat keys stay
+        100 * np.sqrt(k / 10 * (1 - k / 10) / 10)), "episodes": 10, "episode_success": [1] * k + [0] * (10 - k)}
     assert rec["runner"]["config_hash"] == rec["config_hash"] == config_hash(rec["config"])
     assert suites.classify_record(path, rec["runner"]["config_hash"])[0] == "ok"
     # the same sweep again: everything is done
-    res = sweep(tmp_path, methods="vip_rwr,In-Domain VIP-BC", mazes="slide,reach")
+    res = sweep(tmp_path, methods="vip_rwr,In-Domain VIP-BC", columns="slide,reach")
     assert (res.ran, res.skipped) == (0, 8) and len(runs) == 8 and len(ensured) == 1
     # another config: the old records are moved aside and rerun
-    res = sweep(tmp_path, methods="vip_rwr", mazes="slide", seeds="1", overrides=["policy.steps=7"])
+    res = sweep(tmp_path, methods="vip_rwr", columns="slide", seeds="1", overrides=["policy.steps=7"])
     assert res.ran == 1 and res.superseded == ["vip_rwr/slide/seed0"]
     assert list(path.parent.parent.parent.glob("vip_rwr/slide/smoke-seed0.json.superseded-*"))
 
 
 def test_unknown_task_or_method_names_the_valid_ones(tmp_path):
     parser = runner.add_arguments(argparse.ArgumentParser())
-    for flag, value, needle in (("--tasks", "drawer", "unknown task 'drawer' in suite vip_offline_rl; valid: slide, "
+    for flag, value, needle in (("--columns", "drawer", "unknown task 'drawer' in suite vip_offline_rl; valid: slide, "
                                                       "push, pick_and_place, reach"),
                                 ("--methods", "vip_rl", "unknown method 'vip_rl' in suite vip_offline_rl; valid: "
                                                         "vip_rwr, vip_bc, r3m_rwr"),

@@ -39,6 +39,11 @@ def dataset_root(root: str | os.PathLike | None = None) -> Path:
     return Path(root) if root is not None else Path(os.environ.get("GCRL_DATASETS", DEFAULT_DATASETS_ROOT))
 
 
+def manifest_path(name: str, root: str | os.PathLike | None = None) -> Path:
+    """Where the manifest of data set ``name`` lives: ``<datasets>/manifests/<name>.json`` (every table's)."""
+    return dataset_root(root) / "manifests" / f"{name}.json"
+
+
 @contextlib.contextmanager
 def minari_root(root: str | os.PathLike) -> Iterator[None]:
     """Minari reads and writes its datasets under ``$MINARI_DATASETS_PATH``: point it at ``root`` for the block."""

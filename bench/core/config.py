@@ -10,7 +10,7 @@ import copy
 import json
 from typing import Any, Iterable
 
-PROFILES = ("paper", "quick", "smoke")
+PROFILE_NAMES = ("paper", "quick", "smoke")
 
 
 class ConfigError(ValueError):
@@ -18,8 +18,8 @@ class ConfigError(ValueError):
 
 
 def check_profile(profile: str) -> str:
-    if profile not in PROFILES:
-        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
+    if profile not in PROFILE_NAMES:
+        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILE_NAMES)}")
     return profile
 
 
@@ -49,7 +49,7 @@ def apply_override(cfg: dict, assignment: str, opt_in_keys: Iterable[str] = (),
                    open_sections: Iterable[tuple[str, ...]] = OPEN_SECTIONS) -> None:
     """Set one ``key.sub=value`` in ``cfg``; an unknown key is an error naming the valid ones at its level.
 
-    ``opt_in_keys``: dotted keys a method accepts although no profile lists them (its ``OPTIONAL_CONFIG``);
+    ``opt_in_keys``: dotted keys a method accepts although no profile lists them (the registry's ``optional_keys``);
     ``open_sections``: sections whose keys are free-form."""
     if "=" not in assignment:
         raise ValueError(f"override {assignment!r} must look like key.sub=value")

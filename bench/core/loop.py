@@ -15,8 +15,7 @@ keeps, once for everyone:
   interruption, logged again now) are dropped first. A checkpoint that cannot be read is named, moved aside
   (``*.damaged``) and the run starts from step 0.
 
-Seeding (:func:`seed_everything`) and the failure record (:func:`failure`) live here too, so every experiment
-writes the same shape of record when a run fails.
+Seeding (:func:`seed_everything`) lives here too; a run's failure record is bench/core/run.py's.
 """
 from __future__ import annotations
 
@@ -24,7 +23,6 @@ import os
 import platform
 import random
 import sys
-import traceback
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,14 +54,6 @@ def device_description(device: torch.device | str) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-
-
-def failure(error: BaseException, phase: str | None = None, step: int | None = None) -> dict:
-    """The ``"failure"`` entry of a failed record: where it failed, why, and the end of the traceback."""
-    if isinstance(error, NonFiniteLoss):
-        step, phase = error.step, error.phase or phase
-    return {"phase": phase, "step": step, "reason": f"{type(error).__name__}: {error}" if not
-            isinstance(error, NonFiniteLoss) else str(error), "traceback": traceback.format_exc()[-4000:]}
 
 
 LOGGERS = ("csv", "tensorboard", "wandb", "none")

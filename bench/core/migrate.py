@@ -8,6 +8,17 @@ migrated config, so the record's hash equals the one the resolver now gives the 
 runner's ``overrides`` (``--set`` values) are renamed too. Nothing else in the record changes (metrics, curves,
 versions, the runner's command and the recorded "Deviations" text stay as they were written).
 
+Schema 2 → 3 (one record shape across the tables, :func:`_migrate_2_to_3`): every record and its config name the
+run by ``suite``, ``method`` (the registry name; was ``algo``) and ``column`` (was ``maze`` or, in the VIP table,
+``task``); a Maze2D record's ``dataset`` entry becomes ``data`` ({name: sha256}, as the other tables'); the VIP
+table's flat success keys go (``fixed_goal`` keeps them, with ``episode_success``); evaluation and training times
+kept inside ``metrics`` move to ``timing``, and the Maze2D phase times take the one skeleton's names (``eval_s``,
+``train_s`` including its ``sample_s`` and ``curve_eval_s``); ``runner.method`` (the suite's display name) becomes
+``runner.display``; a failure without a ``cause`` gets the one its reason shows (``ArtifactError`` → inputs, an
+executor's loss → process, else run), the only place a reason is read; the hashes are recomputed, now without the
+data and cache folders (``bench.core.records.EXECUTION_KEYS``), and kept weights remember the hash they were saved
+under (``weights.saved_under_hash``), so ``bench eval`` still loads them.
+
 Deviation rows (:func:`migrate_deviations`, no schema change): a suite record's ``runner.deviations`` (and, for a suite
 with ``setting_notes``, ``runner.setting_differences``) that is not rows yet — the docstring text that records held
 before deviations were data, or nothing — becomes the rows of its method's (its experiment's) current data. Rows
@@ -117,7 +128,112 @@ def _migrate_1_to_2(record: dict) -> dict:
     return out
 
 
-MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _migrate_1_to_2}  # from schema k to k + 1
+def _suite_of(record: dict, cfg: dict) -> str | None:
+    runner = record.get("runner") if isinstance(record.get("runner"), dict) else {}
+    return record.get("suite") or cfg.get("suite") or runner.get("suite") or ("qrl_maze2d" if "dataset" in cfg else None)
+
+
+def _renamed(node: dict, renames: dict[str, str]) -> dict:
+    """``node`` with keys renamed in place (the first of two keys that get the same name wins)."""
+    out: dict = {}
+    for key, value in node.items():
+        out.setdefault(renames.get(key, key), value)
+    return out
+
+
+_IDENTITY_V3 = {"algo": "method", "maze": "column", "task": "column"}
+_FAILURE_PREFIXES_V3 = (("ArtifactError", "inputs"), ("executor:", "process"))
+
+
+def _migrate_2_to_3(record: dict) -> dict:
+    out = copy.deepcopy(record)
+    cfg = out.get("config") if isinstance(out.get("config"), dict) else None
+    if cfg is not None:
+        suite = _suite_of(out, cfg)
+        old_hash = out.get("config_hash") or (out.get("runner") or {}).get("config_hash") or config_hash(cfg)
+        if "method" in cfg and "algo" in cfg:  # the VIP table's configs named the method twice
+            cfg.pop("algo")
+        cfg = _renamed(cfg, _IDENTITY_V3)
+        cfg.setdefault("suite", suite)
+        cfg["schema"] = 3
+        out["config"] = cfg
+        out["suite"] = suite
+        digest = config_hash(cfg)
+        out["config_hash"] = digest
+        if isinstance(out.get("runner"), dict) and "config_hash" in out["runner"]:
+            out["runner"]["config_hash"] = digest
+        if isinstance(out.get("weights"), dict) and old_hash != digest:
+            out["weights"].setdefault("saved_under_hash", old_hash)
+    for key in ("algo", "maze", "task"):
+        value = out.pop(key, None)
+        new = _IDENTITY_V3[key]
+        if value is not None and new not in out:
+            out[new] = value
+    if isinstance(out.get("dataset"), dict) and "name" in out["dataset"]:
+        dataset = out.pop("dataset")
+        out["data"] = {dataset["name"]: dataset.get("flat_sha256")}
+    out.setdefault("data", {})
+    timing = out.setdefault("timing", {}) or {}
+    if "update_s" in timing:  # the Maze2D phase times under the one skeleton's names
+        timing["train_s"] = round(timing.pop("update_s") + timing.get("sample_s", 0.0) + timing.get("curve_eval_s", 0.0), 3)
+    if "final_eval_s" in timing:
+        timing["eval_s"] = timing.pop("final_eval_s")
+    if "eval_s" in out:
+        timing["eval_s"] = out.pop("eval_s")
+    metrics = out.get("metrics") if isinstance(out.get("metrics"), dict) else {}
+    if isinstance(metrics.get("fixed_goal"), dict) and "episode_success" in metrics:  # the VIP table's flat keys
+        metrics["fixed_goal"]["episode_success"] = metrics.pop("episode_success")
+        if "eval_s" in metrics:
+            timing["eval_s"] = metrics.pop("eval_s")
+        for flat in ("success", "success_se", "rollouts"):
+            metrics.pop(flat, None)
+    if isinstance(metrics.get("navigation"), dict):
+        for key in ("eval_s", "train_s"):
+            if key in metrics["navigation"]:
+                timing[key] = metrics["navigation"].pop(key)
+    out["timing"] = timing
+    out.setdefault("resumed_from_step", 0)
+    runner = out.get("runner")
+    if isinstance(runner, dict) and "method" in runner and "display" not in runner:
+        runner["display"] = runner.pop("method")
+    failure = out.get("failure")
+    if isinstance(failure, dict) and "cause" not in failure:
+        reason = str(failure.get("reason") or "")
+        failure["cause"] = next((c for prefix, c in _FAILURE_PREFIXES_V3 if reason.startswith(prefix)), "run")
+    out["schema"] = 3
+    first = [k for k in _ORDER_V3 if k in out]
+    return {**{k: out[k] for k in first}, **{k: v for k, v in out.items() if k not in first}}
+
+
+_ORDER_V3 = ("schema", "status", "suite", "method", "column", "profile", "seed", "config", "config_hash", "data",
+             "metrics", "curve", "failure", "timing", "resumed_from_step", "versions", "device", "threads")
+
+
+def relink_needs(records: dict[str, dict], renamed_hashes: dict[str, str]) -> int:
+    """Point every migrated record's ``config.needs`` at its dependencies' new config hashes (``renamed_hashes``:
+    old → new, of the records migrated together), recomputing its own hash, until nothing changes (a dependency of a
+    dependency). Returns how many records changed."""
+    changed = 0
+    for _ in range(len(records) + 1):
+        moved = {}
+        for record in records.values():
+            needs = record["config"].get("needs") if isinstance(record.get("config"), dict) else None
+            if not isinstance(needs, dict) or not any(h in renamed_hashes for h in needs.values()):
+                continue
+            record["config"]["needs"] = {dep: renamed_hashes.get(h, h) for dep, h in needs.items()}
+            old, new = record["config_hash"], config_hash(record["config"])
+            record["config_hash"] = new
+            if isinstance(record.get("runner"), dict) and "config_hash" in record["runner"]:
+                record["runner"]["config_hash"] = new
+            moved[old] = new
+            changed += 1
+        if not moved:
+            return changed
+        renamed_hashes = moved
+    return changed
+
+
+MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _migrate_1_to_2, 2: _migrate_2_to_3}  # from schema k to k + 1
 
 
 def migrate_record(record: dict) -> dict:
@@ -134,13 +250,16 @@ def migrate_record(record: dict) -> dict:
 
 
 def migrate_results(results_dir: str | os.PathLike = "results") -> dict:
-    """Rewrite every record of an older schema under ``results_dir`` (``**/*.json``) in place, atomically.
+    """Rewrite every record of an older schema under ``results_dir`` (``**/*.json``) in place, atomically; records
+    migrated together keep their dependency links (:func:`relink_needs`).
 
     Returns ``{"migrated": Counter(folder → n), "current": n, "skipped": [paths that are not records],
     "errors": [(path, message)]}``; ``folder`` is the first two parts of the record's path under ``results_dir``
     (``runs/<suite>``, ``ablations/<name>``)."""
     root = Path(results_dir)
     report: dict = {"migrated": Counter(), "current": 0, "skipped": [], "errors": []}
+    migrated: dict[Path, dict] = {}
+    renamed_hashes: dict[str, str] = {}
     for path in sorted(root.rglob("*.json")):
         if any(part.endswith(".work") for part in path.relative_to(root).parts):
             continue
@@ -152,11 +271,16 @@ def migrate_results(results_dir: str | os.PathLike = "results") -> dict:
             report["current"] += 1
             continue
         try:
-            migrated = migrate_record(record)
+            migrated[path] = migrate_record(record)
         except ValueError as error:
             report["errors"].append((str(path), str(error)))
             continue
-        write_json_atomic(path, migrated)
+        old = record.get("config_hash") or (record.get("runner") or {}).get("config_hash")
+        if old:
+            renamed_hashes[old] = migrated[path]["config_hash"]
+    relink_needs({str(p): r for p, r in migrated.items()}, renamed_hashes)
+    for path, record in migrated.items():
+        write_json_atomic(path, record)
         rel = path.relative_to(root).parts
         report["migrated"]["/".join(rel[:2]) if len(rel) > 2 else rel[0]] += 1
     return report

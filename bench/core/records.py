@@ -17,10 +17,11 @@ from importlib import metadata
 from pathlib import Path
 from typing import IO, Any, Callable
 
-SCHEMA_VERSION = 2  # docs/interfaces.md; bump when a record's meaning changes (and add a migration: bench/core/migrate.py)
-# how a run executes, not what it computes: left out of the hash (``inputs``: where the records of the runs it
-# depends on lie; their config hashes are in ``needs``, which is hashed)
-EXECUTION_KEYS = ("threads", "inputs")
+SCHEMA_VERSION = 3  # docs/interfaces.md; bump when a record's meaning changes (and add a migration: bench/core/migrate.py)
+# how and where a run executes, not what it computes: left out of the hash (``inputs``: where the records of the runs
+# it depends on lie, their config hashes are in ``needs``, which is hashed; the ``root`` / ``dir`` keys: where data
+# and caches live, verified by checksum wherever they are)
+EXECUTION_KEYS = ("threads", "inputs", "dataset.root", "data.root", "cache.dir")
 RUN_DISK_BYTES = 64 * 2**20  # the room one run may need while it runs: record, kept weights, checkpoint, logs, picture
 VERSION_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium-robotics", "mujoco", "minari", "numpy")
 
@@ -31,8 +32,16 @@ def canonical(obj: Any) -> Any:
 
 
 def config_hash(cfg: dict) -> str:
-    """sha256 of the canonical resolved config without ``EXECUTION_KEYS`` (``--threads`` alone reruns nothing)."""
-    body = {k: v for k, v in canonical(cfg).items() if k not in EXECUTION_KEYS}
+    """sha256 of the canonical resolved config without ``EXECUTION_KEYS`` (``--threads`` or another data folder
+    alone reruns nothing)."""
+    body = canonical(cfg)
+    for dotted in EXECUTION_KEYS:
+        *sections, leaf = dotted.split(".")
+        node = body
+        for key in sections:
+            node = node.get(key) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
@@ -173,13 +182,3 @@ def package_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             versions[name] = "missing"
     return versions
-
-
-def new_run_record(cfg: dict, suite: str, device: str) -> dict:
-    """A run's record before it has results: the keys the records of every table share (docs/interfaces.md);
-    ``cfg`` holds the run's ``algo`` (the method), ``maze`` (its column), ``profile``, ``seed`` and ``threads``."""
-    return {"schema": SCHEMA_VERSION, "status": "running", "suite": suite, "algo": cfg["algo"], "maze": cfg["maze"],
-            "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg, "config_hash": config_hash(cfg),
-            "data": {}, "metrics": {}, "curve": [], "failure": None, "versions": package_versions(),
-            "device": device, "threads": int(cfg["threads"])}
-

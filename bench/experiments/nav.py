@@ -16,8 +16,8 @@
    standard error and nodes expanded; (start, goal) pairs from the evaluation seed only (paired across methods and
    training seeds). Pictures: the embedding coloured by true position and planned paths over the layout.
 
-Record (results/runs/plan2vec_navigation/<method>/<layout>/<profile>-seed<k>.json): the runner's and report's
-generic keys (``algo`` = the method, ``maze`` = the layout), ``metrics = {"navigation": {"success", "success_se",
+Record (results/runs/plan2vec_navigation/<method>/<layout>/<profile>-seed<k>.json): the one record shape
+(bench/core/run.py) with ``column`` = the layout, ``metrics = {"navigation": {"success", "success_se",
 "episodes", "nodes_expanded", "steps", "optimal_hops", ...}, "graph": {"edges", "precision", "recall", ...},
 "local_metric": {...}}``, ``curve`` (phases ``local_metric`` and ``method``), ``pictures = {"rollouts":
 "<stem>.paths.png"}``.
@@ -28,10 +28,8 @@ Differences from the paper (``DIFFERENCES``, the rows the report shows):
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import hashlib
-import importlib
 import json
 import time
 from pathlib import Path
@@ -41,10 +39,12 @@ import numpy as np
 import torch
 
 from algos import plan2vec as p2v
+from algos import registry
 from bench.core import artifacts, deviations as deviations_data, loop
+from bench.core.artifacts import dataset_root
 from bench.core.config import apply_override, check_common, check_ranges, get_dotted
-from bench.core.records import SCHEMA_VERSION, new_run_record, write_record
-from bench.tasks.maze2d.datasets import dataset_root
+from bench.core.records import SCHEMA_VERSION
+from bench.core.run import Run, execute
 from bench.tasks.nav import data as nav_data
 from bench.tasks.nav import evaluate as nav_eval
 from bench.tasks.nav.layouts import LAYOUTS, check_layout, get_layout
@@ -78,8 +78,6 @@ DIFFERENCES = deviations_data.rows(
 __doc__ = deviations_data.docstring(__doc__, {"setting": DIFFERENCES}, marker="[differences]")
 
 SUITE = "plan2vec_navigation"
-METHODS = {"plan2vec": "algos.plan2vec", "sptm": "algos.sptm", "vae": "algos.vae", "random": "algos.random_neighbour",
-           "random_ranking": "algos.random_ranking"}
 PROTOCOL = "navigation"
 EVAL = {  # the authors' evaluator in our units (see Differences); episodes per run
     "paper": {"episodes": 1000, "budget": 20, "goal_radius": 15.0, "success_radius": 2.0, "epsilon": 0.05},
@@ -94,27 +92,18 @@ RANGES = {"seed": (0, None), "threads": (1, None), "data.seed": (0, None), "trai
           "eval.success_radius": (0.0, None), "eval.epsilon": (0.0, 1.0)}
 
 
-def check_method(method: str) -> str:
-    if method not in METHODS:
-        raise ValueError(f"unknown navigation method {method!r}; valid: {', '.join(METHODS)}")
-    return method
-
-
-def method_module(method: str):
-    return importlib.import_module(METHODS[check_method(method)])
-
-
-def resolve(method: str, layout: str, profile: str, seed: int = 0, overrides: Iterable[str] = ()) -> dict:
+def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: Iterable[str] = ()) -> dict:
     """The full config of one run: the method's profile, Plan2Vec's local metric and graph, the evaluator's
-    settings, then dotted ``overrides`` (an unknown key is an error listing the valid ones)."""
-    module = method_module(method)
-    check_layout(layout)
+    settings, then dotted ``overrides`` (an unknown key is an error listing the valid ones); ``column`` is the
+    layout."""
+    spec = registry.get(method, SUITE)
+    layout = check_layout(column)
     nav_data.check_profile(profile)
     cfg = {
-        "schema": SCHEMA_VERSION, "suite": SUITE, "algo": method, "maze": layout, "profile": profile,
+        "schema": SCHEMA_VERSION, "suite": SUITE, "method": method, "column": layout, "profile": profile,
         "seed": int(seed), "device": "cpu", "threads": 1,
         "data": {"profile": profile, "seed": 0, "root": None},
-        **copy.deepcopy(module.PROFILES[profile]),
+        **copy.deepcopy(spec.profile_table()[profile]),
         "local_metric": copy.deepcopy(p2v.LOCAL_METRIC[profile]),
         "graph": copy.deepcopy(p2v.GRAPH),
         "eval": {"protocols": [PROTOCOL], **EVAL[profile]},
@@ -123,13 +112,13 @@ def resolve(method: str, layout: str, profile: str, seed: int = 0, overrides: It
         cfg["train"]["steps"] = int(cfg["train"]["steps"][layout])
     for assignment in overrides:
         apply_override(cfg, assignment)
-    check_method(cfg["algo"])
-    check_layout(cfg["maze"])
+    spec = registry.get(cfg["method"], SUITE)
+    check_layout(cfg["column"])
     if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
         raise ValueError(f"eval.protocols of a navigation run must be [{PROTOCOL!r}], got {cfg['eval']['protocols']}")
-    check_ranges(cfg, {**RANGES, **getattr(module, "CONFIG_RANGES", {})})
+    check_ranges(cfg, {**RANGES, **spec.ranges})
     check_common(cfg)
-    for key, valid in getattr(module, "CONFIG_CHOICES", {}).items():  # before any work, not at make_agent
+    for key, valid in spec.choices.items():  # before any work, not at make_agent
         if get_dotted(cfg, key) not in valid:
             raise ValueError(f"{key} = {get_dotted(cfg, key)!r}; valid: {', '.join(valid)}")
     return cfg
@@ -148,7 +137,7 @@ def local_metric_and_graph(cfg: dict, images: torch.Tensor, walks: torch.Tensor,
     body = {k: v for k, v in spec.items() if k != "log_every"}
     key = hashlib.sha256(json.dumps({"data": data_sha, "local_metric": body, "seed": cfg["seed"], "version": 1},
                                     sort_keys=True).encode()).hexdigest()[:16]
-    path = dataset_root(cfg["data"]["root"]) / "cache" / "nav" / f"local-metric-{cfg['maze']}-{key}.pt"
+    path = dataset_root(cfg["data"]["root"]) / "cache" / "nav" / f"local-metric-{cfg['column']}-{key}.pt"
     sidecar = path.with_suffix(".json")
     with artifacts.exclusive(path):
         state = None
@@ -172,17 +161,17 @@ def local_metric_and_graph(cfg: dict, images: torch.Tensor, walks: torch.Tensor,
             checkpoint = loop.Checkpoint(path.with_name(f".{path.stem}.checkpoint.pt"), max(steps // 10, 1), key,
                                          generators=[generator])
             started = time.perf_counter()
-            curve, _ = loop.train(agent, sampler.sample, steps, label=f"local metric {cfg['maze']}",
+            curve, _ = loop.train(agent, sampler.sample, steps, label=f"local metric {cfg['column']}",
                                   log_every=int(spec["log_every"]), phase="local_metric", checkpoint=checkpoint,
                                   quiet=quiet)
             train_s = time.perf_counter() - started
             started = time.perf_counter()
-            local = pairwise_with_progress(agent.loss_module.net, images, f"graph {cfg['maze']}: φ of every pair",
+            local = pairwise_with_progress(agent.loss_module.net, images, f"graph {cfg['column']}: φ of every pair",
                                            quiet)
             state = {"net": agent.loss_module.net.state_dict(), "local": local, "curve": curve, "steps": steps,
                      "train_s": train_s, "pairwise_s": time.perf_counter() - started, "key": key}
             artifacts.write_manifest(sidecar, {"sha256": artifacts.save_torch(path, state), "key": key,
-                                               "layout": cfg["maze"], "seed": cfg["seed"], "data": data_sha})
+                                               "layout": cfg["column"], "seed": cfg["seed"], "data": data_sha})
             checkpoint.remove()
     graph = p2v.build_graph(state["local"], walks, float(cfg["graph"]["threshold"]),
                             bool(cfg["graph"]["trajectory_edges"]))
@@ -223,10 +212,10 @@ def evaluate(cfg: dict, heuristic, graph: p2v.Graph, layout, progress_label: str
     e = cfg["eval"]
     neighbours = graph.neighbours()
     pairs = nav_eval.episode_pairs(layout.positions, neighbours, int(e["episodes"]), float(e["goal_radius"]),
-                                   EVAL_SEED + list(LAYOUTS).index(cfg["maze"]))
+                                   EVAL_SEED + list(LAYOUTS).index(cfg["column"]))
     with Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("moves"),
                   TimeElapsedColumn(), disable=quiet) as progress:
-        bar = progress.add_task(progress_label or f"evaluating {cfg['algo']}", total=int(e["budget"]))
+        bar = progress.add_task(progress_label or f"evaluating {cfg['method']}", total=int(e["budget"]))
         result = nav_eval.navigate(neighbours, layout.positions, pairs, heuristic, int(e["budget"]),
                                    float(e["success_radius"]), float(e["epsilon"]), EVAL_SEED,
                                    progress=lambda t: progress.advance(bar))
@@ -236,124 +225,66 @@ def evaluate(cfg: dict, heuristic, graph: p2v.Graph, layout, progress_label: str
 
 # ------------------------------------------------------------------------------------------------- run
 def run(cfg: dict, record_path, quiet: bool = True) -> dict:
-    """Local metric + graph (cached), the method, the episodes; the record written atomically and returned."""
+    """Local metric + graph (cached), the method, the episodes; the record written atomically and returned
+    (bench/core/run.py: a failure inside is a returned failed record)."""
     torch.set_num_threads(int(cfg["threads"]))
-    started = time.perf_counter()
-    record_path = Path(record_path)
-    record = new_run_record(cfg, SUITE, "cpu")
-    phase = "data"
-    try:
-        module = method_module(cfg["algo"])
+    return execute(cfg, record_path, lambda r: _body(r, quiet), "cpu")
+
+
+def _body(run: Run, quiet: bool) -> None:
+    cfg, record = run.cfg, run.record
+    spec = registry.get(cfg["method"], SUITE)
+    with run.phase("data"):
         d = cfg["data"]
-        data, manifest = nav_data.load(cfg["maze"], d["profile"], d["seed"], d["root"])
+        data, manifest = nav_data.load(cfg["column"], d["profile"], d["seed"], d["root"])
         record["data"][manifest["name"]] = manifest["sha256"]
         images, walks = data["images"], data["walks"]  # all a method sees
-        layout = get_layout(cfg["maze"])
-        phase = "local_metric"
+        layout = get_layout(cfg["column"])
+    with run.phase("local_metric"):
         graph, lm_info, lm_curve = local_metric_and_graph(cfg, images, walks, manifest["sha256"], quiet)
         record["curve"] += lm_curve
         record["metrics"]["local_metric"] = lm_info
         record["metrics"]["graph"] = graph_quality(graph, layout)
-        phase = "method"
-        agent, train_s = None, 0.0
-        if getattr(module, "TRAINED", True):
+    agent, checkpoint = None, None
+    if spec.kind == registry.TRAINED:
+        with run.phase("train"):
             generator = _generator(int(cfg["seed"]) * 1000 + 2)
-            agent = module.make_agent(cfg, tuple(images.shape[1:]), "cpu")
-            sampler = module.make_sampler(cfg, images, walks, graph, generator)
+            agent = spec.hook("make_agent")(cfg, tuple(images.shape[1:]), "cpu")
+            sampler = spec.hook("make_sampler")(cfg, images, walks, graph, generator)
             steps = int(cfg["train"]["steps"])
-            work_dir = record_path.with_name(record_path.name[:-len(".json")] + ".work")
-            checkpoint = loop.Checkpoint(work_dir / "checkpoint.pt", max(steps // 10, 1), record["config_hash"],
-                                         generators=[generator])
-            t0 = time.perf_counter()
-            curve, resumed = loop.train(agent, sampler.sample, steps, label=f"{cfg['algo']} {cfg['maze']}",
-                                        log_every=int(cfg["train"]["log_every"]), phase="method",
-                                        checkpoint=checkpoint, quiet=quiet)
-            train_s = time.perf_counter() - t0
+            checkpoint = loop.Checkpoint(run.sibling(".work") / "checkpoint.pt", max(steps // 10, 1),
+                                         record["config_hash"], generators=[generator])
+            curve, record["resumed_from_step"] = loop.train(
+                agent, sampler.sample, steps, label=f"{cfg['method']} {cfg['column']}",
+                log_every=int(cfg["train"]["log_every"]), phase="method", checkpoint=checkpoint, quiet=quiet)
             record["curve"] += curve
-            record["resumed_from_step"] = resumed
-        heuristic = module.make_heuristic(agent, images, cfg, graph)
-        phase = "eval"
-        t0 = time.perf_counter()
+    heuristic = spec.hook("make_heuristic")(agent, images, cfg, graph)
+    with run.phase("eval"):
         metrics, result, pairs = evaluate(cfg, heuristic, graph, layout, quiet=quiet)
-        metrics["eval_s"] = time.perf_counter() - t0
-        metrics["train_s"] = train_s
         record["metrics"][PROTOCOL] = metrics
-        phase = "pictures"
+    with run.phase("pictures"):
         from bench.tasks.nav import pictures
-        stem = record_path.name[:-len(".json")]
-        record_path.parent.mkdir(parents=True, exist_ok=True)
-        embedding = heuristic_embedding(module, agent, images)
-        pictures.draw_run(layout, result, pairs, embedding, record_path.parent / f"{stem}.paths.png",
-                          title=f"{cfg['algo']} on {cfg['maze']} (seed {cfg['seed']}): "
+
+        embedding = (spec.hook("embed_views")(agent, images).cpu().numpy() if "embed_views" in spec.hooks
+                     else None)  # Plan2Vec's Φ, the VAE's μ: the embedding drawn beside the paths
+        picture = run.sibling(".paths.png")
+        picture.parent.mkdir(parents=True, exist_ok=True)
+        pictures.draw_run(layout, result, pairs, embedding, picture,
+                          title=f"{cfg['method']} on {cfg['column']} ({cfg['profile']}, seed {cfg['seed']}): "
                                 f"success {metrics['success']:.1f} %")
-        record["pictures"] = {"rollouts": f"{stem}.paths.png"}  # the report's picture key
-        record["status"] = "ok"
-        if agent is not None:
-            checkpoint.remove()
-    except Exception as error:  # noqa: BLE001 - every failure becomes the job's failed record, phase kept
-        record["status"] = "failed"
-        record["failure"] = loop.failure(error, phase)
-    record["wall_time_s"] = time.perf_counter() - started
-    write_record(record_path, record)
-    return record
-
-
-def heuristic_embedding(module, agent, images: torch.Tensor):
-    """``[V, d]`` the method's embedding of every view where it has one (Plan2Vec's Φ, the VAE's μ), else None."""
-    embed = getattr(module, "embed_views", None)
-    return None if embed is None or agent is None else embed(agent, images).cpu().numpy()
+        record["pictures"] = {"rollouts": picture.name}  # the report's picture key
+    if checkpoint is not None:
+        checkpoint.remove()
 
 
 # ------------------------------------------------------------------------------------------------- runner
-def implemented(method: str | None) -> tuple[bool, str]:
-    if method not in METHODS:
-        return False, f"not implemented (not a navigation method; valid: {', '.join(METHODS)})"
-    try:
-        method_module(method)
-    except ImportError as error:
-        return False, f"not implemented ({error})"
-    return True, ""
-
-
-def deviations(method: str) -> list[dict]:
-    """The method's deviation rows (its module's ``DEVIATIONS``) as a record holds them."""
-    return deviations_data.to_dicts(method_module(method).DEVIATIONS[method])
-
-
 def prepare(specs: list, console) -> None:
     """Build the data sets the runs need, once, in the parent (jobs side by side must not race)."""
     needed: dict[tuple, set] = {}
     for spec in specs:
         d = spec.cfg["data"]
-        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(spec.cfg["maze"])
+        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(spec.cfg["column"])
     for (profile, seed, root), layouts in needed.items():
         ordered = [x for x in LAYOUTS if x in layouts]
         console.print(f"navigation data ({profile}, seed {seed}): checking / building {', '.join(ordered)}")
         nav_data.ensure(ordered, profile, seed, root=root, quiet=True)
-
-
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.experiments.nav", description="one Plan2Vec-table run")
-    parser.add_argument("--method", required=True)
-    parser.add_argument("--layout", required=True)
-    parser.add_argument("--profile", default="quick")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--set", action="append", default=[], dest="overrides")
-    parser.add_argument("--out", default=None)
-    args = parser.parse_args(argv)
-    cfg = resolve(args.method, args.layout, args.profile, args.seed, args.overrides)
-    out = args.out or f"results/runs/{SUITE}/{cfg['algo']}/{cfg['maze']}/{cfg['profile']}-seed{cfg['seed']}.json"
-    nav_data.ensure([cfg["maze"]], cfg["data"]["profile"], cfg["data"]["seed"], cfg["data"]["root"], quiet=False)
-    record = run(cfg, out, quiet=False)
-    if record["status"] != "ok":
-        raise SystemExit(f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}: failed in {record['failure']['phase']}: "
-                         f"{record['failure']['reason']}")
-    m = record["metrics"][PROTOCOL]
-    g = record["metrics"]["graph"]
-    print(f"{cfg['algo']} {cfg['maze']} s{cfg['seed']}: success {m['success']:.1f}% ± {m['success_se']:.1f} over "
-          f"{m['episodes']} episodes, {m['nodes_expanded']:.1f} nodes expanded; graph precision {g['precision']:.2f} "
-          f"recall {g['recall']:.2f}; {record['wall_time_s']:.0f} s → {out}")
-
-
-if __name__ == "__main__":
-    main()

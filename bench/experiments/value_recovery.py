@@ -4,13 +4,13 @@ back over every (state, goal) pair of the exact grid MDP and compared with V*.
 
 ``resolve(method, column, profile, seed, overrides) -> cfg`` and ``run(cfg, record_path) -> record`` (the runner's
 backend, bench/suites/value_recovery.json): the dataset (:mod:`bench.tasks.mountaincar.data`, verified), the
-method's agent (:data:`METHODS`: its module's value-recovery profile and ``make_value_agent``), the goal sampler
+method's agent (its registry entry: its module's value-recovery profile and ``make_value_agent``), the goal sampler
 (:mod:`bench.tasks.mountaincar.replay`), the one loop (curve points: Spearman and greedy-action optimality over all
 states × 64 fixed goal cells), then the measures (:mod:`bench.tasks.mountaincar.evaluate`) and the arrays the
 report draws (each method's learned value to the hilltop and to two single cells, V* beside them), in one record.
 
-Record (``results/runs/value_recovery/<method>/mountaincar/<profile>-seed<k>.json``): the runner's generic keys
-(``algo`` = the method, ``maze`` = the column), ``metrics.value_recovery`` (``spearman``, ``affine_rmse``,
+Record (``results/runs/value_recovery/<method>/mountaincar/<profile>-seed<k>.json``): the one record shape
+(bench/core/run.py, ``column`` = ``mountaincar``), ``metrics.value_recovery`` (``spearman``, ``affine_rmse``,
 ``affine_r2``, ``greedy_optimal``, ``chance``, ``pairs``, ``hilltop_spearman``, ``hilltop_success``,
 ``hilltop_steps``, ``optimal_steps``), ``arrays`` (per picture goal: ``learned`` and ``truth`` over the grid, and the
 greedy paths to the hilltop), ``curve``, ``weights`` (kept beside the record, git-ignored), ``timing``.
@@ -22,18 +22,17 @@ Differences from the paper's setting:
 from __future__ import annotations
 
 import copy
-import time
-from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 import torch
 
-from algos import crl, gcql, qrl
+from algos import registry
 from bench.core import artifacts, loop
 from bench.core import deviations as deviations_data
 from bench.core.config import apply_override, check_common, check_ranges
-from bench.core.records import SCHEMA_VERSION, new_run_record, write_record
+from bench.core.records import SCHEMA_VERSION
+from bench.core.run import Run, execute
 from bench.tasks.mountaincar import data as mc_data
 from bench.tasks.mountaincar import evaluate as mc_eval
 from bench.tasks.mountaincar.mdp import ACTIONS, FEATURES, DiscreteMountainCar
@@ -50,14 +49,6 @@ PICTURE_GOALS = {"valley_floor": (-0.525, 0.0), "left_slope_moving_right": (-0.9
 # What the networks see of a cell: its normalised centre (position, velocity), or its one-hot indicator (a tabular
 # input, ``--set state_features=onehot``: any value over the cells is representable; 2.5-10x the update cost).
 STATE_FEATURES = "coordinates"
-# method → (its module, the profiles attribute, the agent maker, the batch key that feeds its ``action``)
-METHODS = {
-    "mc_qrl": (qrl, "VALUE_RECOVERY_PROFILES", qrl.make_value_agent, "action_onehot"),
-    "mc_qlearning": (gcql, "PROFILES", gcql.make_value_agent, "action"),
-    "mc_qlearning_quasimetric": (gcql, "QUASIMETRIC_PROFILES", gcql.make_value_agent, "action"),
-    "mc_crl": (crl, "VALUE_RECOVERY_PROFILES", crl.make_value_agent, "action_onehot"),
-    "mc_crl_quasimetric": (crl, "QUASIMETRIC_VALUE_RECOVERY_PROFILES", crl.make_value_agent, "action_onehot"),
-}
 # ``measure_goals``: the goal cells of the final measures (None: every cell; smoke: a fixed subset, for seconds)
 EVAL = {"paper": {"protocols": [PROTOCOL], "curve_goals": CURVE_GOALS, "measure_goals": None},
         "quick": {"protocols": [PROTOCOL], "curve_goals": CURVE_GOALS, "measure_goals": None},
@@ -93,33 +84,22 @@ DIFFERENCES = deviations_data.rows(
 __doc__ = deviations_data.docstring(__doc__, {"setting": DIFFERENCES}, marker="[differences]")
 
 
-def check_method(method: str) -> str:
-    if method not in METHODS:
-        raise ValueError(f"unknown value-recovery method {method!r}; valid: {', '.join(METHODS)}")
-    return method
-
-
-def profiles(method: str) -> dict:
-    module, attribute, _, _ = METHODS[check_method(method)]
-    return getattr(module, attribute)
-
-
 def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: Iterable[str] = ()) -> dict:
     """The full config of one run: the method's value-recovery profile, the data, then dotted ``overrides``."""
     if column != COLUMN:
         raise ValueError(f"unknown value-recovery column {column!r}; valid: {COLUMN}")
     mc_data.check_profile(profile)
-    method_profiles = profiles(method)
+    method_profiles = registry.get(method, SUITE).profile_table()
     if profile not in method_profiles:
         raise ValueError(f"method {method!r} has no profile {profile!r}; valid: {', '.join(method_profiles)}")
-    cfg = {"schema": SCHEMA_VERSION, "suite": SUITE, "algo": method, "maze": column, "profile": profile,
+    cfg = {"schema": SCHEMA_VERSION, "suite": SUITE, "method": method, "column": column, "profile": profile,
            "seed": int(seed), "device": "cpu", "threads": 1, "data": {"profile": profile, "seed": 0, "root": None},
            "state_features": STATE_FEATURES,
            **copy.deepcopy(method_profiles[profile]), "eval": copy.deepcopy(EVAL[profile])}
     cfg["train"].setdefault("checkpoint_every", max(int(cfg["train"]["steps"]) // 10, 1))
     for assignment in overrides:
         apply_override(cfg, assignment)
-    check_method(cfg["algo"])
+    registry.get(cfg["method"], SUITE)
     if cfg["state_features"] not in FEATURES:
         raise ValueError(f"state_features={cfg['state_features']!r}; valid: {', '.join(FEATURES)}")
     if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
@@ -141,46 +121,47 @@ def picture_goal_cells(mdp: DiscreteMountainCar) -> dict[str, int]:
 
 
 def readout(method: str, agent):
-    return METHODS[method][0].value_readout(agent, ACTIONS)
+    return registry.get(method, SUITE).hook("value_readout")(agent, ACTIONS)
 
 
 def agent_and_batches(cfg: dict, flat, mdp: DiscreteMountainCar, generator: torch.Generator, device):
     """``(agent, sample)``: the method's value-only agent and a callable drawing its training batches."""
-    _, _, maker, action_key = METHODS[cfg["algo"]]
+    spec = registry.get(cfg["method"], SUITE)
     features = cfg["state_features"]
-    agent = maker(cfg, mdp.features(features).shape[1], ACTIONS, device)
+    agent = spec.hook("make_value_agent")(cfg, mdp.features(features).shape[1], ACTIONS, device)
     sampler = GoalSampler(flat, mdp, cfg["sampler"]["goals"], int(cfg["train"]["batch_size"]), generator, device,
                           features)
 
     def sample():
         batch = sampler.sample()
-        if action_key != "action":  # a method whose networks read the action one-hot
-            batch.set("action", batch.get(action_key))
+        if spec.action_input != "action":  # a method whose networks read the action one-hot
+            batch.set("action", batch.get(spec.action_input))
         return batch
 
     return agent, sample
 
 
 def run(cfg: dict, record_path, quiet: bool = True) -> dict:
-    """Train, measure, write the record (atomically) and return it; a failure is a returned failed record."""
+    """Train, measure, write the record (atomically) and return it (bench/core/run.py: a failure inside is a
+    returned failed record)."""
     torch.set_num_threads(int(cfg["threads"]))
-    started = time.perf_counter()
-    record_path = Path(record_path)
-    record = new_run_record(cfg, SUITE, loop.device_description(cfg["device"]))
-    timing = {}
-    phase = "data"
-    try:
+    return execute(cfg, record_path, lambda r: _body(r, quiet), loop.device_description(cfg["device"]))
+
+
+def _body(run: Run, quiet: bool) -> None:
+    cfg, record = run.cfg, run.record
+    with run.phase("data"):
         d = cfg["data"]
         flat, manifest = mc_data.load(d["profile"], d["seed"], d["root"])
         record["data"][manifest["name"]] = manifest["flat_sha256"]
         mdp = DiscreteMountainCar(**manifest["grid"])
-        device = torch.device(cfg["device"])
-        phase = "train"
+    device = torch.device(cfg["device"])
+    with run.phase("train"):
         loop.seed_everything(int(cfg["seed"]))
         generator = torch.Generator().manual_seed(int(cfg["seed"]) * 1000 + 7)
         features = cfg["state_features"]
         agent, sample = agent_and_batches(cfg, flat, mdp, generator, device)
-        view = readout(cfg["algo"], agent)
+        view = readout(cfg["method"], agent)
         curve_goals = _curve_goal_cells(mdp, int(cfg["eval"]["curve_goals"]))
 
         def evaluate(step: int) -> dict:
@@ -191,17 +172,13 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
                     f"eval/{PROTOCOL}/greedy_optimal": measures["greedy_optimal"]}
 
         train = cfg["train"]
-        work_dir = record_path.with_name(record_path.name[:-len(".json")] + ".work")
-        checkpoint = loop.Checkpoint(work_dir / "checkpoint.pt", int(train["checkpoint_every"]), record["config_hash"],
-                                     generators=[generator])
-        t0 = time.perf_counter()
-        curve, record["resumed_from_step"] = loop.train(
-            agent, sample, int(train["steps"]), label=f"{cfg['algo']} s{cfg['seed']}", log_every=int(train["log_every"]),
-            eval_every=int(train["eval_every"]), evaluate=evaluate, checkpoint=checkpoint, quiet=quiet)
-        timing["train_s"] = time.perf_counter() - t0
-        record["curve"] = curve
-        phase = "measure"
-        t0 = time.perf_counter()
+        checkpoint = loop.Checkpoint(run.sibling(".work") / "checkpoint.pt", int(train["checkpoint_every"]),
+                                     record["config_hash"], generators=[generator])
+        record["curve"], record["resumed_from_step"] = loop.train(
+            agent, sample, int(train["steps"]), label=f"{cfg['method']} s{cfg['seed']}",
+            log_every=int(train["log_every"]), eval_every=int(train["eval_every"]), evaluate=evaluate,
+            checkpoint=checkpoint, quiet=quiet)
+    with run.phase("measure"):
         agent.loss_module.eval()
         measure_goals = cfg["eval"]["measure_goals"]
         pairs = mc_eval.pair_measures(view, mdp, None if measure_goals is None else
@@ -215,25 +192,18 @@ def run(cfg: dict, record_path, quiet: bool = True) -> dict:
         arrays = {"hilltop": {"learned": _rounded(hill_arrays["value"]),
                               "truth": _rounded(mdp.distance_to_set(mdp.hilltop)), "paths": hill_arrays["paths"]}}
         for name, cell in picture_goal_cells(mdp).items():
-            arrays[name] = {"cell": cell, "learned": _rounded(mc_eval.single_goal_values(view, mdp, cell, device, features)),
+            arrays[name] = {"cell": cell,
+                            "learned": _rounded(mc_eval.single_goal_values(view, mdp, cell, device, features)),
                             "truth": _rounded(mdp.optimal_distances[:, cell])}
         record["arrays"] = {"grid": dict(manifest["grid"]), **arrays}
         record["curve"].append({"step": int(train["steps"]), f"eval/{PROTOCOL}/spearman": pairs["spearman"],
                                 f"eval/{PROTOCOL}/greedy_optimal": pairs["greedy_optimal"]})
-        timing["measure_s"] = time.perf_counter() - t0
-        phase = "weights"
-        weights = record_path.with_name(record_path.name[:-len(".json")] + ".weights.pt")
-        state = {"loss_module": agent.loss_module.state_dict(), "algo": cfg["algo"], "config_hash": record["config_hash"]}
+    with run.phase("weights"):
+        weights = run.sibling(".weights.pt")
+        state = {"loss_module": agent.loss_module.state_dict(), "method": cfg["method"],
+                 "config_hash": record["config_hash"]}
         record["weights"] = {"file": weights.name, "sha256": artifacts.save_torch(weights, state)}
-        record["status"] = "ok"
-        checkpoint.remove()
-    except Exception as error:  # noqa: BLE001 - every failure becomes the job's failed record, phase kept
-        record["status"] = "failed"
-        record["failure"] = loop.failure(error, phase)
-    record["timing"] = {k: round(v, 2) for k, v in timing.items()}
-    record["wall_time_s"] = time.perf_counter() - started
-    write_record(record_path, record)
-    return record
+    checkpoint.remove()
 
 
 def _rounded(values: np.ndarray) -> list:
@@ -242,52 +212,9 @@ def _rounded(values: np.ndarray) -> list:
 
 
 # ------------------------------------------------------------------------------------------------- runner
-def implemented(method: str | None) -> tuple[bool, str]:
-    if method not in METHODS:
-        return False, f"not implemented (not a value-recovery method; valid: {', '.join(METHODS)})"
-    return True, ""
-
-
-def deviations(method: str) -> list[dict]:
-    """The method's deviation rows (its module's ``DEVIATIONS``) as a record holds them."""
-    return deviations_data.to_dicts(METHODS[check_method(method)][0].DEVIATIONS[method])
-
-
 def prepare(specs: list, console) -> None:
     """Build the datasets the runs need, once, in the parent (jobs side by side must not race)."""
     needed = {(s.cfg["data"]["profile"], int(s.cfg["data"]["seed"]), s.cfg["data"]["root"]) for s in specs}
     for profile, seed, root in sorted(needed, key=str):
         console.print(f"dataset {mc_data.dataset_name(profile, seed)}: checking / building")
         mc_data.ensure(profile, seed, root, quiet=True)
-
-
-def main(argv=None) -> None:
-    """``python -m bench.experiments.value_recovery --method mc_qrl --profile quick --seed 0 [--set k=v ...]``: one run."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m bench.experiments.value_recovery", description="one value-recovery run")
-    parser.add_argument("--method", required=True, choices=list(METHODS))
-    parser.add_argument("--profile", default="quick")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--set", action="append", default=[], dest="overrides")
-    parser.add_argument("--out", default=None)
-    args = parser.parse_args(argv)
-    try:
-        cfg = resolve(args.method, COLUMN, args.profile, args.seed, args.overrides)
-    except ValueError as error:
-        raise SystemExit(f"error: {error}")
-    out = args.out or f"results/runs/{SUITE}/{cfg['algo']}/{COLUMN}/{cfg['profile']}-seed{cfg['seed']}.json"
-    mc_data.ensure(cfg["data"]["profile"], cfg["data"]["seed"], cfg["data"]["root"], quiet=False)
-    record = run(cfg, out, quiet=False)
-    if record["status"] != "ok":
-        raise SystemExit(f"{cfg['algo']} s{cfg['seed']}: failed in {record['failure']['phase']}: "
-                         f"{record['failure']['reason']}")
-    m = record["metrics"][PROTOCOL]
-    print(f"{cfg['algo']} s{cfg['seed']}: Spearman {m['spearman']:.3f}, affine R² {m['affine_r2']:.3f}, greedy "
-          f"optimal {m['greedy_optimal']:.3f} (chance {m['chance']:.3f}), hilltop ρ {m['hilltop_spearman']:.3f}, "
-          f"success {m['hilltop_success']:.0f} %; {record['wall_time_s']:.0f} s → {out}")
-
-
-if __name__ == "__main__":
-    main()
-

@@ -18,24 +18,15 @@
    together with one batched policy call per step. Evaluation episode seeds depend on the task only (the same
    episodes for every method and training seed: paired comparisons).
 
-Record (results/runs/vip_offline_rl/<method>/<task>/<profile>-seed<k>.json)::
+Record (results/runs/vip_offline_rl/<method>/<task>/<profile>-seed<k>.json): the one record shape
+(bench/core/run.py) with ``column`` = the Fetch task, ``data`` = {data set name: sha256 of its frames},
+``metrics = {"fixed_goal": {"success": %, "success_se": %, "episodes": N, "episode_success": [0/1, ...]},
+"repr": {"cached", "path", "train_s"}, "policy": {...}}`` and ``curve`` points of phases ``repr`` and ``policy``.
 
-    {"schema": 1, "status": "ok" | "failed", "suite": "vip_offline_rl", "method", "task", "profile", "seed",
-     "algo": method, "maze": task,   # the runner's / report's generic keys (docs/interfaces.md)
-     "config": {...}, "config_hash", "data": {name: sha256 of frames},
-     "metrics": {"fixed_goal": {"success": %, "success_se": %, "episodes": N},   # the report's protocol layout
-                 "success": %, "success_se": %, "rollouts": N, "episode_success": [0/1, ...],
-                 "repr": {"cached": bool, "path": ..., "train_s": ...}, "policy": {...}, "eval_s": ...},
-     "curve": [{"phase": "repr" | "policy", "step": k, "loss_...": ...}], "failure": null | {...},
-     "versions": {...}, "device": "cpu", "threads": 1, "wall_time_s": ...}
-
-As a runner suite (bench/suites/vip_offline_rl.json, ``"backend": "bench.experiments.vip:BACKEND"``): ``python -m bench
+As a runner suite (bench/suites/vip_offline_rl.json, ``"backend": "bench.experiments.vip"``): ``python -m bench
 sweep --suite vip_offline_rl --profile quick --seeds 0,`` resolves every (method, task, seed) with :func:`resolve`,
-builds the missing data sets once in the parent (:func:`prepare`), runs :func:`run` per job and writes
-``results/vip_offline_rl.md``; resuming, config hashes and failed records are the runner's (bench/suites/runner.py).
-
-CLI (one run): ``python -m bench.experiments.vip --method vip_rwr --task reach --profile quick --seed 0 --set
-repr.steps=3000 --out results/runs/...json``.
+builds the missing data sets once in the parent (:func:`prepare`) and runs :func:`run` per job; one run:
+``python -m bench train --suite vip_offline_rl --method vip_rwr --column reach --profile quick --seed 0``.
 
 Differences from the paper's setting (``DIFFERENCES``, the rows the report shows; the seed's numbers stand beside
 ours for orientation only):
@@ -44,7 +35,6 @@ ours for orientation only):
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import functools
 import hashlib
@@ -60,15 +50,17 @@ from tensordict import TensorDict
 from torch import nn
 
 from algos import r3m as r3m_mod
+from algos import registry
 from algos import vip as vip_mod
 from bench.core import deviations as deviations_data
 from bench.core import artifacts, loop
 from bench.core.agent import Agent
+from bench.core.artifacts import dataset_root
 from bench.core.config import apply_override, check_common, check_ranges
-from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, write_record
+from bench.core.records import SCHEMA_VERSION
+from bench.core.run import Run, execute
 from bench.tasks.fetch import data as vip_data
 from bench.tasks.fetch import envs as fetch
-from bench.tasks.maze2d.datasets import dataset_root
 
 DIFFERENCES = deviations_data.rows(
     ("Tasks: four simulated Fetch tasks (gymnasium-robotics v4 Reach / Push / PickAndPlace / Slide in MuJoCo), each "
@@ -105,52 +97,30 @@ DIFFERENCES = deviations_data.rows(
 __doc__ = deviations_data.docstring(__doc__, {"setting": DIFFERENCES}, marker="[differences]")
 
 SUITE = "vip_offline_rl"
-METHODS = {
-    "vip_rwr": {"repr": "vip", "source": "corpus", "policy": "rwr"},
-    "vip_bc": {"repr": "vip", "source": "corpus", "policy": "bc"},
-    "r3m_rwr": {"repr": "r3m", "source": "corpus", "policy": "rwr"},
-    "r3m_bc": {"repr": "r3m", "source": "corpus", "policy": "bc"},
-    "scratch_bc": {"repr": "none", "source": "none", "policy": "bc"},
-    "indomain_vip_rwr": {"repr": "vip", "source": "demos", "policy": "rwr"},
-    "indomain_vip_bc": {"repr": "vip", "source": "demos", "policy": "bc"},
-}
-# Method names as the seed's table writes them (bench/data/seed_vip_offline_rl.csv: method, pretraining).
-TABLE_NAMES = {
-    "vip_rwr": ("VIP-RWR", "pre-trained"), "vip_bc": ("VIP-BC", "pre-trained"),
-    "r3m_rwr": ("R3M-RWR", "pre-trained"), "r3m_bc": ("R3M-BC", "pre-trained"),
-    "scratch_bc": ("Scratch-BC", "none"),
-    "indomain_vip_rwr": ("VIP-RWR", "in-domain"), "indomain_vip_bc": ("VIP-BC", "in-domain"),
-}
 EVAL_ROLLOUTS = {"paper": 100, "quick": 50, "smoke": 2}
 PROTOCOL = "fixed_goal"  # the one evaluation protocol (the runner passes it as eval.protocols; the report reads it)
 
 
-def check_method(method: str) -> str:
-    if method not in METHODS:
-        raise ValueError(f"unknown VIP-table method {method!r}; valid: {', '.join(METHODS)}")
-    return method
-
-
-def resolve(method: str, task: str, profile: str, seed: int = 0, overrides: Iterable[str] = ()) -> dict:
-    """The full config of one run (profiles of algos.vip / algos.r3m, then dotted ``overrides``)."""
-    spec = METHODS[check_method(method)]
-    vip_data.check_task(task)
+def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: Iterable[str] = ()) -> dict:
+    """The full config of one run (the registry's recipe of ``method`` over the profiles of algos.vip / algos.r3m,
+    then dotted ``overrides``); ``column`` is the Fetch task."""
+    recipe = registry.get(method, SUITE).representation
+    task = vip_data.check_task(column)
     vip_data.check_profile(profile)
-    repr_profiles = r3m_mod.PROFILES if spec["repr"] == "r3m" else vip_mod.PROFILES
-    base = repr_profiles[profile]
-    repr_cfg = {"kind": spec["repr"], "source": spec["source"], **copy.deepcopy(base["repr"])}
+    base = registry.get(method, SUITE).profile_table()[profile]
+    repr_cfg = {"kind": recipe.kind, "source": recipe.source, **copy.deepcopy(base["repr"])}
     indomain_steps = repr_cfg.pop("indomain_steps", None)  # a profile's budget for pre-training on the 20-30 demos
-    if spec["source"] == "demos" and indomain_steps is not None:
+    if recipe.source == "demos" and indomain_steps is not None:
         repr_cfg["steps"] = indomain_steps
     policy = {k: v for k, v in base["policy"].items() if k != "tau_with_failures"}
     policy["log_every"] = max(int(policy["steps"]) // 20, 1)
-    if spec["policy"] == "bc":
+    if recipe.policy == "bc":
         policy["tau"] = 0.0
     else:
         policy["tau"] = float(base["policy"]["tau_with_failures"] if task == vip_data.FAILURE_TASK
                               else base["policy"]["tau"])
     cfg = {
-        "schema": SCHEMA_VERSION, "suite": SUITE, "method": method, "task": task, "profile": profile,
+        "schema": SCHEMA_VERSION, "suite": SUITE, "method": method, "column": task, "profile": profile,
         "seed": int(seed), "device": "cpu", "threads": 1,
         "data": {"profile": profile, "seed": 0, "root": None},
         "repr": repr_cfg,
@@ -160,8 +130,8 @@ def resolve(method: str, task: str, profile: str, seed: int = 0, overrides: Iter
     }
     for assignment in overrides:
         apply_override(cfg, assignment)
-    check_method(cfg["method"])
-    vip_data.check_task(cfg["task"])
+    registry.get(cfg["method"], SUITE)
+    vip_data.check_task(cfg["column"])
     if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
         raise ValueError(f"eval.protocols of a VIP-table run must be [{PROTOCOL!r}], got {cfg['eval']['protocols']}")
     check_ranges(cfg, RANGES)
@@ -204,7 +174,7 @@ def _repr_videos(cfg):
     if cfg["repr"]["source"] == "corpus":
         data, manifest = vip_data.load_corpus(d["profile"], d["seed"], d["root"])
     else:
-        data, manifest = vip_data.load_demos(cfg["task"], d["profile"], d["seed"], d["root"])
+        data, manifest = vip_data.load_demos(cfg["column"], d["profile"], d["seed"], d["root"])
     return data["frames"], data["length"], {manifest["name"]: manifest["sha256"]["frames"]}
 
 
@@ -217,7 +187,7 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
     body = {k: v for k, v in r.items() if k != "log_every"}
     key = hashlib.sha256(json.dumps({"sources": sources, "repr": body, "seed": cfg["seed"],
                                      "version": 2}, sort_keys=True).encode()).hexdigest()[:16]
-    where = cfg["task"] if r["source"] == "demos" else "corpus"
+    where = cfg["column"] if r["source"] == "demos" else "corpus"
     path = _cache_dir(cfg) / f"{r['kind']}-{where}-{key}.pt"
     sidecar = path.with_suffix(".json")  # the cache's manifest (the .pt's sha256), written after the .pt
     with artifacts.exclusive(path):  # runs side by side that need this encoder: one trains it, the others load it
@@ -319,7 +289,7 @@ def train_policy(cfg, demos: TensorDict, encoder: nn.Module | None, generator: t
                            "reward": reward[idx]}, batch_size=[B])
 
     net.train()
-    curve, _ = loop.train(agent, sample, steps, label=f"policy {cfg['method']} {cfg['task']}",
+    curve, _ = loop.train(agent, sample, steps, label=f"policy {cfg['method']} {cfg['column']}",
                           log_every=int(p["log_every"]), phase="policy", quiet=quiet)
     if encoder is not None:
         net.encoder = encoder  # same head, now reading pixels through the frozen encoder
@@ -362,99 +332,48 @@ def evaluate(net: nn.Module, task: str, rollouts: int, n_envs: int = 10) -> list
 
 # ------------------------------------------------------------------------------------------------- run
 def run(cfg: dict, record_path, quiet: bool = True) -> dict:
-    """Pre-train (or load) the representation, fit the policy, evaluate; write the record atomically; return it."""
+    """Pre-train (or load) the representation, fit the policy, evaluate; the record written atomically and returned
+    (bench/core/run.py: a failure inside is a returned failed record)."""
     torch.set_num_threads(int(cfg["threads"]))
-    started = time.perf_counter()
-    record_path = Path(record_path)
-    record = {"schema": SCHEMA_VERSION, "status": "running", "suite": SUITE, "method": cfg["method"],
-              "task": cfg["task"], "algo": cfg["method"], "maze": cfg["task"],  # generic keys: runner, report
-              "profile": cfg["profile"], "seed": cfg["seed"], "config": cfg,
-              "config_hash": config_hash(cfg), "data": {}, "metrics": {}, "curve": [], "failure": None,
-              "versions": package_versions(), "device": "cpu", "threads": int(cfg["threads"])}
-    phase = "data"
-    try:
+    return execute(cfg, record_path, lambda r: _body(r, quiet), "cpu")
+
+
+def _body(run: Run, quiet: bool) -> None:
+    cfg, record = run.cfg, run.record
+    with run.phase("data"):
         d = cfg["data"]
-        demos, demo_manifest = vip_data.load_demos(cfg["task"], d["profile"], d["seed"], d["root"])
+        demos, demo_manifest = vip_data.load_demos(cfg["column"], d["profile"], d["seed"], d["root"])
         record["data"][demo_manifest["name"]] = demo_manifest["sha256"]["frames"]
-        encoder, repr_info = None, {"cached": None, "path": None, "train_s": 0.0}  # Scratch-BC: none
-        if cfg["repr"]["kind"] != "none":
-            phase = "repr"
+    encoder, repr_info = None, {"cached": None, "path": None, "train_s": 0.0}  # Scratch-BC: none
+    if cfg["repr"]["kind"] != "none":
+        with run.phase("repr"):
             encoder, repr_info, repr_curve = pretrain(cfg, quiet)
             if float(cfg["repr"].get("center_crop", 1.0)) < 1.0:  # the authors centre-crop what they embed too
                 encoder = CenterCropped(encoder, float(cfg["repr"]["center_crop"]))
             record["data"].update(repr_info.pop("sources"))
             record["curve"] += repr_curve
-        phase = "policy"
+    with run.phase("policy"):
         generator = _seeded_generator(int(cfg["seed"]) * 1000 + 2)
         net, policy_curve, policy_info = train_policy(cfg, demos, encoder, generator, quiet=quiet)
         record["curve"] += policy_curve
-        phase = "eval"
-        eval_started = time.perf_counter()
-        episodes = evaluate(net, cfg["task"], int(cfg["eval"]["episodes"]), int(cfg["eval"]["envs"]))
+    with run.phase("eval"):
+        episodes = evaluate(net, cfg["column"], int(cfg["eval"]["episodes"]), int(cfg["eval"]["envs"]))
         n = len(episodes)
         p = sum(episodes) / n
-        success, success_se = 100.0 * p, 100.0 * math.sqrt(p * (1 - p) / n)
-        record["metrics"] = {PROTOCOL: {"success": success, "success_se": success_se, "episodes": n},
-                             "success": success, "success_se": success_se,
-                             "rollouts": n, "episode_success": episodes, "repr": repr_info,
-                             "policy": policy_info, "eval_s": time.perf_counter() - eval_started}
-        record["status"] = "ok"
-    except Exception as error:  # noqa: BLE001 - every failure becomes the job's failed record, phase kept
-        record["status"] = "failed"
-        record["failure"] = loop.failure(error, phase)
-    record["wall_time_s"] = time.perf_counter() - started
-    write_record(record_path, record)
-    return record
+        record["metrics"] = {PROTOCOL: {"success": 100.0 * p, "success_se": 100.0 * math.sqrt(p * (1 - p) / n),
+                                        "episodes": n, "episode_success": episodes},
+                             "repr": repr_info, "policy": policy_info}
 
 
 # ------------------------------------------------------------------------------------------------- runner
-def implemented(method: str | None) -> tuple[bool, str]:
-    if method in METHODS:
-        return True, ""
-    return False, f"not implemented (not a VIP-table method; valid: {', '.join(METHODS)})"
-
-
-def deviations(method: str) -> list[dict]:
-    """The method's deviation rows (``DEVIATIONS`` of algos/r3m.py or algos/vip.py) as a record holds them."""
-    module = r3m_mod if METHODS[check_method(method)]["repr"] == "r3m" else vip_mod
-    return deviations_data.to_dicts(module.DEVIATIONS[method])
-
-
 def prepare(specs: list, console) -> None:
     """Build the demo sets and the corpus the runs need, once, in the parent (jobs side by side must not race)."""
     needed: dict[tuple, set] = {}
     for spec in specs:
         d = spec.cfg["data"]
-        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(spec.cfg["task"])
+        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(spec.cfg["column"])
     for (profile, seed, root), tasks in needed.items():
         ordered = tuple(t for t in vip_data.TASK_NAMES if t in tasks)
         console.print(f"VIP data ({profile}, seed {seed}): checking / building the demos of {', '.join(ordered)} "
                       f"and the corpus")
         vip_data.ensure(profile, seed, root=root, tasks=ordered, quiet=True)
-
-
-
-
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.experiments.vip", description="one VIP-table run")
-    parser.add_argument("--method", required=True)
-    parser.add_argument("--task", required=True)
-    parser.add_argument("--profile", default="quick")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--set", action="append", default=[], dest="overrides")
-    parser.add_argument("--out", default=None)
-    args = parser.parse_args(argv)
-    cfg = resolve(args.method, args.task, args.profile, args.seed, args.overrides)
-    out = args.out or f"results/runs/{SUITE}/{cfg['method']}/{cfg['task']}/{cfg['profile']}-seed{cfg['seed']}.json"
-    record = run(cfg, out, quiet=False)
-    if record["status"] != "ok":
-        raise SystemExit(f"{cfg['method']} {cfg['task']} s{cfg['seed']}: failed in {record['failure']['phase']}: "
-                         f"{record['failure']['reason']}")
-    m = record["metrics"]
-    print(f"{cfg['method']} {cfg['task']} s{cfg['seed']}: success {m['success']:.1f}% ± {m['success_se']:.1f} "
-          f"over {m['rollouts']} rollouts; {record['wall_time_s']:.0f} s (repr cached: {m['repr']['cached']}) "
-          f"→ {out}")
-
-
-if __name__ == "__main__":
-    main()

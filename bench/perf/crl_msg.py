@@ -59,16 +59,16 @@ def _update_fn(agent, td):
 
 def _cfg(module, profiles, algo, profile, **model):
     cfg = copy.deepcopy(profiles[profile])
-    cfg["algo"] = algo
+    cfg["method"] = algo
     cfg["model"].update(model)
     return cfg
 
 
 def _prepare(name, cfg):
-    module = crl if cfg["algo"] == "crl" else msg
+    module = crl if cfg["method"] == "crl" else msg
     torch.manual_seed(0)
     agent = module.make_agent(cfg, 4, 4, 2, "cpu")
-    if cfg["algo"] != "crl":
+    if cfg["method"] != "crl":
         agent.on_step(cfg["loss"]["bc_steps"])  # time the LCB actor phase
     step = _update_fn(agent, _batch(cfg["train"]["batch_size"]))
     step()

@@ -2,9 +2,18 @@
 torch's FlopCounterMode: convolutions and matmuls, forward + backward) against the fp32 GEMM rate measured in the
 same run, and plans/s for a batch of episodes at each maze's horizon. One thread unless stated.
 
+Each update row also times the update as it was before the U-Net's CPU kernels (``before_ms``: the nn.Conv1d /
+GroupNorm / Mish module chain, bit for bit the earlier network, and a per-tensor Adam), the two forms taking turns in
+the same run; ``speedup`` = before / now.
+
 ``run(quick) -> list[dict]``; ``--full`` adds the paper profile's full DDPM chain for a batch of plans.
 """
 from __future__ import annotations
+
+import contextlib
+import dataclasses
+import statistics
+import time
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -19,7 +28,7 @@ PLAN_BATCH = 16  # episodes planned together
 
 
 def _cfg(profile: str, maze: str) -> dict:
-    return {**diffuser.PROFILES[profile], "maze": maze, "seed": 0}
+    return {**diffuser.PROFILES[profile], "column": maze, "seed": 0}
 
 
 def _agent_and_batch(profile: str, maze: str, device="cpu", batch_size: int | None = None):
@@ -44,6 +53,44 @@ def _rows(loss) -> str:
     return f"H={loss.horizon * loss.stride} as {loss.horizon} rows, stride {loss.stride}"
 
 
+@contextlib.contextmanager
+def _module_chain():
+    """The U-Net as the nn.Conv1d / GroupNorm / Mish module chain on this CPU (what it ran before its CPU kernels)."""
+    saved = diffuser.FUSED_DEVICES
+    diffuser.FUSED_DEVICES = ()
+    try:
+        yield
+    finally:
+        diffuser.FUSED_DEVICES = saved
+
+
+def _before(agent, batch, cfg):
+    """One update of ``agent`` as it was before the CPU kernels: the module chain and a per-tensor Adam (its own
+    state, over the same parameters)."""
+    old = dataclasses.replace(agent, optimizers=[torch.optim.Adam(agent.loss_module.network.parameters(),
+                                                                  lr=cfg["optim"]["lr"], foreach=False)])
+
+    def step():
+        with _module_chain():
+            loop.update(old, batch)
+
+    return step
+
+
+def _interleaved_ms(fns: dict, reps: int, rounds: int = 3) -> dict:
+    """Median ms of each of ``fns`` over ``rounds × reps`` calls, the forms taking turns round by round (so that a
+    shared machine's load falls on both), one warm-up call per round."""
+    times = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            fn()
+            for _ in range(reps):
+                start = time.perf_counter()
+                fn()
+                times[name].append((time.perf_counter() - start) * 1e3)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
 def update_rows(quick: bool, peak: float) -> list[dict]:
     rows = []
     for profile in ("quick", "paper"):
@@ -52,14 +99,19 @@ def update_rows(quick: bool, peak: float) -> list[dict]:
             with FlopCounterMode(display=False) as counter:
                 loop.update(agent, batch)
             gflop = counter.get_total_flops() / 1e9
-            reps = 7 if profile == "quick" else 3
-            ms = median_ms(lambda: loop.update(agent, batch), reps=reps, warmup=1)
-            achieved = gflop / (ms * 1e-3)
-            rows.append({"name": f"Diffuser update, {profile} profile", "config":
-                         f"{maze}: {_rows(agent.loss_module)}, dim={cfg['model']['dim']}, "
-                         f"batch={cfg['train']['batch_size']}",
-                         "median_ms": ms, "rate": f"{1e3 / ms:,.1f} updates/s", "gflop_per_step": gflop,
-                         "achieved_gflops": achieved, "of_fp32_peak": f"{achieved / peak:.0%}"})
+            row = {"name": f"Diffuser update, {profile} profile", "config":
+                   f"{maze}: {_rows(agent.loss_module)}, dim={cfg['model']['dim']}, batch={cfg['train']['batch_size']}"}
+            if profile == "quick":  # beside the update as it was (the paper size's time is its GEMMs either way)
+                ms = _interleaved_ms({"now": lambda: loop.update(agent, batch), "before": _before(agent, batch, cfg)},
+                                     reps=3, rounds=5)
+                now = ms["now"]
+                before = {"before_ms": ms["before"], "before_of_fp32_peak": f"{gflop / (ms['before'] * 1e-3) / peak:.0%}",
+                          "speedup": f"{ms['before'] / now:.2f}×"}
+            else:
+                now, before = median_ms(lambda: loop.update(agent, batch), reps=3, warmup=1), {}
+            achieved = gflop / (now * 1e-3)
+            rows.append({**row, "median_ms": now, "rate": f"{1e3 / now:,.1f} updates/s", "gflop_per_step": gflop,
+                         "achieved_gflops": achieved, "of_fp32_peak": f"{achieved / peak:.0%}", **before})
     return rows
 
 

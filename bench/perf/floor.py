@@ -36,7 +36,7 @@ GEMM_OPS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::matm
 def quick_agent(algo: str, data=None, profile: str = "quick", device="cpu", batch_size: int | None = None):
     """``(agent, batch, cfg)``: ``algo``'s agent at ``profile`` (quick by default) on ``device`` and one batch from
     the real goal sampler (drawn on CPU, moved to ``device``); ``batch_size``: the profile's unless given."""
-    import algos
+    from algos import registry
     from bench.experiments import maze2d
     from bench.tasks.maze2d.mazes import get_maze
     from bench.tasks.maze2d.replay import GoalConditionedSampler
@@ -47,9 +47,8 @@ def quick_agent(algo: str, data=None, profile: str = "quick", device="cpu", batc
         return _agent_and_batch(profile, DIFFUSER_MAZE, device, batch_size)
     overrides = [f"train.batch_size={batch_size}"] if batch_size else []
     cfg = maze2d.resolve(algo, "umaze", profile, 0, overrides + ([f"device={device}"] if device != "cpu" else []))
-    module, _ = algos.get(algo)
     torch.manual_seed(0)
-    agent = module.make_agent(cfg, 4, 4, 2, torch.device(device))
+    agent = registry.get(algo).hook("make_agent")(cfg, 4, 4, 2, torch.device(device))
     data = synthetic_transitions(100_000) if data is None else data
     sampler = GoalConditionedSampler(data, maze2d.resolve_goal_specs(cfg, get_maze("umaze")),
                                      cfg["train"]["batch_size"], seed=0,

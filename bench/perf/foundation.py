@@ -76,17 +76,17 @@ def evaluation(quick: bool) -> list[dict]:
 
 
 def gcbc_updates(quick: bool) -> list[dict]:
-    import algos
+    from algos import registry
     from bench.experiments import maze2d
     from bench.tasks.maze2d.replay import GoalConditionedSampler
     from bench.core.loop import update
 
     rows = []
-    module, _ = algos.get("gcbc")
+    make_agent = registry.get("gcbc").hook("make_agent")
     data = synthetic_transitions(200_000)
     for profile in ("quick", "paper"):
         cfg = maze2d.resolve("gcbc", "umaze", profile)
-        agent = module.make_agent(cfg, 4, 4, 2, "cpu")
+        agent = make_agent(cfg, 4, 4, 2, "cpu")
         sampler = GoalConditionedSampler(data, cfg["sampler"]["goals"], cfg["train"]["batch_size"], seed=0)
         batch = sampler.sample()
 

@@ -34,6 +34,7 @@ from typing import Callable
 import torch
 from tensordict import TensorDict
 
+from algos import registry
 from bench.core import loop
 from bench.core.records import atomic_write
 from bench.perf.common import MatmulFlops, gemm_peak_gflops, markdown_table, median_ms, sync
@@ -64,10 +65,9 @@ def _cap(batch_size: int, max_batch: int | None) -> int:
 def maze_case(algo: str, device: str, max_batch: int | None) -> Case:
     """``algo``'s paper agent on the device and one batch from its real sampler (synthetic transitions; Diffuser:
     random windows of large's horizon, its longest), as ``make perf``'s floor group builds them."""
-    import algos
     from bench.perf import floor
 
-    paper_batch = algos.get(algo)[1]["paper"]["train"]["batch_size"]
+    paper_batch = registry.get(algo).profile_table()["paper"]["train"]["batch_size"]
     agent, batch, cfg = floor.quick_agent(algo, profile="paper", device=device,
                                           batch_size=_cap(paper_batch, max_batch))
     maze = floor.DIFFUSER_MAZE if algo == "diffuser" else "umaze"
@@ -80,7 +80,7 @@ def value_recovery_case(method: str, device: str, max_batch: int | None, data_ro
     from bench.tasks.mountaincar.mdp import DiscreteMountainCar
 
     value_recovery.mc_data.ensure("smoke", 0, root=data_root, quiet=True)
-    paper = value_recovery.profiles(method)["paper"]
+    paper = registry.get(method).profile_table()["paper"]
     batch = _cap(paper["train"]["batch_size"], max_batch)
     cfg = value_recovery.resolve(method, "mountaincar", "paper", 0, [f"train.batch_size={batch}"])
     flat, manifest = value_recovery.mc_data.load("smoke", 0, data_root)
@@ -154,7 +154,8 @@ def all_cases(device: str, max_batch: int | None, data_root: Path, only: list[st
     from bench.experiments import value_recovery
 
     makers = [(a, lambda a=a: maze_case(a, device, max_batch)) for a in MAZE_METHODS]
-    makers += [(m, lambda m=m: value_recovery_case(m, device, max_batch, data_root)) for m in value_recovery.METHODS]
+    makers += [(m, lambda m=m: value_recovery_case(m, device, max_batch, data_root))
+               for m in registry.of_suite(value_recovery.SUITE)]
     makers += [("nav", lambda: nav_cases(device, max_batch)), ("vip", lambda: vip_cases(device, max_batch))]
     return [(name, make) for name, make in makers if not only or name in only]
 

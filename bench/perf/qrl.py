@@ -134,7 +134,7 @@ def update_flops(m: dict, batch: int, obs_dim: int = 4, act_dim: int = 2) -> flo
 
 def _config(widths: int, latent: int, comps: int, dims: int, actor: list[int], batch: int, bf16: bool) -> dict:
     cfg = copy.deepcopy(qrl.PROFILES["paper"])
-    cfg["algo"] = "qrl"
+    cfg["method"] = "qrl"
     cfg["model"].update({"encoder_hidden": [widths] * 3, "latent_dim": latent, "projector_hidden": [widths] * 2,
                          "iqe_components": comps, "iqe_dim_per_component": dims, "dynamics_hidden": [widths] * 3,
                          "actor_hidden": actor, "autocast": "bf16" if bf16 else None})

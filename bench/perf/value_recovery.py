@@ -12,6 +12,7 @@ import time
 
 import torch
 
+from algos import registry
 from bench.core import loop
 from bench.perf.common import MatmulFlops, gemm_peak_gflops, median_ms, single_threaded
 from bench.tasks.mountaincar import data as mc_data
@@ -21,7 +22,7 @@ from bench.tasks.mountaincar.replay import GoalSampler
 
 
 def _dataset(mdp: DiscreteMountainCar):
-    spec = mc_data.PROFILES["quick"]
+    spec = mc_data.RECIPES["quick"]
     episodes = mc_data.generate(mdp, spec["episodes"], spec["episode_length"], 0)
     return mc_data.flat_from_episodes(mdp, episodes["cells"], episodes["actions"])
 
@@ -31,14 +32,14 @@ def method_rows(mdp, flat, peak: float, reps: int) -> list[dict]:
 
     rows = []
     goals = vr._curve_goal_cells(mdp, vr.CURVE_GOALS)
-    for method, (_, _, maker, action_key) in vr.METHODS.items():
+    for method, spec in registry.of_suite(vr.SUITE).items():
         cfg = vr.resolve(method, vr.COLUMN, "quick")
-        agent = maker(cfg, 2, ACTIONS, "cpu")
+        agent = spec.hook("make_value_agent")(cfg, 2, ACTIONS, "cpu")
         sampler = GoalSampler(flat, mdp, cfg["sampler"]["goals"], cfg["train"]["batch_size"],
                               torch.Generator().manual_seed(0))
         batch = sampler.sample()
-        if action_key != "action":
-            batch.set("action", batch.get(action_key))
+        if spec.action_input != "action":
+            batch.set("action", batch.get(spec.action_input))
         counter = MatmulFlops()
         with counter:
             loop.update(agent, batch)
@@ -87,7 +88,7 @@ def sampler_rows(mdp, flat, reps: int) -> list[dict]:
 
 
 def data_rows() -> list[dict]:
-    spec = mc_data.PROFILES["quick"]
+    spec = mc_data.RECIPES["quick"]
     n = spec["episodes"] * spec["episode_length"]
     ms = median_ms(lambda: mc_data.generate(DiscreteMountainCar(**GRID), spec["episodes"], spec["episode_length"], 0),
                    reps=3, warmup=1)

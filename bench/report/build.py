@@ -2,27 +2,27 @@
 
 Reads ``<results>/runs/<suite>/**/*.json`` (records of the current schema; records of another schema and unreadable
 files are listed, never mixed in), the suite definition (bench/suites/<suite>.json) and the seed document's table
-(bench/data/<seed_table>). It never imports an algorithm or opens a dataset: whether a method is "not implemented" is
-decided from the suite (``algo: null``) and from whether its module file exists; each method's deviation rows and
-the setting's differences come from the records only (the runner stores them as ``bench.core.deviations`` rows).
+(``seed_table``, under bench/report/data/). It never imports an algorithm or opens a dataset: whether a method is
+"not implemented" is decided from the registry (``algos.registry``) and whether its module file exists; each method's
+deviation rows and the setting's differences come from the records only (the runner stores them as
+``bench.core.deviations`` rows).
 
 Outputs:
 - ``<results>/<suite>.csv``: tidy, one row per run x protocol x scalar metric (all profiles);
 - ``<results>/<suite>.md``: the seed's table layout for one profile (rows = methods, columns = setting x maze, cells
   ``mean ± std (n seeds)``, best of ours per column in bold, the seed's published value beside each cell, per-setting
   averages computed as in the seed: the mean over mazes of the per-maze means), IQM and mean with stratified-bootstrap
-  95 % CIs (bench/stats.py), learning curves and a bar chart (PNG under ``<results>/figures/<suite>/``), a header
+  95 % CIs (bench/report/stats.py), learning curves and a bar chart (PNG under ``<results>/figures/<suite>/``), a header
   (profile, seeds, hardware, versions, total compute, the commands that regenerate it) and a deviations section.
   Other profiles found get ``<results>/<suite>-<profile>.md``.
 
-Suites laid out otherwise use the same tables through a few optional suite keys: ``tasks`` / ``column_noun`` (columns
-that are not mazes, bench.suites.suites.load_suite), ``column_labels`` (column headers), ``group_label`` (a column showing
-each method's ``group``), ``seed_table_layout`` (a seed table with other column names, mapped onto
-setting/maze/method/mean/std by :func:`canonical_seed_table`, each method's row chosen by its ``seed_row``), a
-method's ``module`` (the module that declares its ``DEVIATIONS``), a method's ``label`` (what the report calls
-it: a template filled from its records' config, e.g. ``"MSG (#critic={model.num_critics})"``; its ``display`` stays the
-name the seed table and the runner use) and ``setting_notes`` (the experiment module whose ``DIFFERENCES`` rows the
-runs record and the report shows).
+Every suite names its ``columns`` and their ``column_noun`` (maze, task, layout); suites laid out otherwise use the
+same tables through a few optional keys: ``column_labels`` (column headers), ``group_label`` (a column showing each
+method's ``group``), ``seed_table_layout`` (a seed table with other column names, mapped onto
+setting/maze/method/mean/std by :func:`canonical_seed_table`, each method's row chosen by its ``seed_row``) and a
+method's ``label`` (what the report calls it: a template filled from its records' config, e.g.
+``"MSG (#critic={model.num_critics})"``; its ``display`` stays the name the seed table and the runner use). The
+setting's differences are the ``DIFFERENCES`` rows of the suite's ``backend``, as the runs recorded them.
 """
 from __future__ import annotations
 

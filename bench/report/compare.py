@@ -65,7 +65,7 @@ def compare(suite_name: str, revision: str, methods: list[str] | None = None, re
     it has not replaced yet."""
     suite = suites.load_suite(suite_name)
     metric = suite.get("metric", "normalized_d4rl")
-    known = [m["algo"] for m in suite["methods"] if m.get("algo")]
+    known = [m["method"] for m in suite["methods"] if m["method"]]
     wanted = methods or known
     unknown = [m for m in wanted if m not in known]
     if unknown:
@@ -78,14 +78,14 @@ def compare(suite_name: str, revision: str, methods: list[str] | None = None, re
         old = {r["_path"]: (r.get("config_hash"), r.get("metrics")) for r in then}
         now = [r for r in now if old.get(r["_path"]) != (r.get("config_hash"), r.get("metrics"))]
     rows = []
-    for algo in wanted:
-        for maze in suite["mazes"]:
+    for name in wanted:
+        for column in suite["columns"]:
             for setting in suite["settings"]:
-                before = cell_stats(scores(then, algo, maze, setting["protocol"], metric))
-                after = cell_stats(scores(now, algo, maze, setting["protocol"], metric))
+                before = cell_stats(scores(then, name, column, setting["protocol"], metric))
+                after = cell_stats(scores(now, name, column, setting["protocol"], metric))
                 if before[2] == 0 and after[2] == 0:
                     continue
-                rows.append({"method": algo, "maze": maze, "setting": setting["name"], "before": before,
+                rows.append({"method": name, "column": column, "setting": setting["name"], "before": before,
                              "after": after, "shift": _pooled_shift(before, after)})
     return rows
 
@@ -98,10 +98,10 @@ def _cell(stat: tuple) -> str:
 
 
 def markdown(rows: list[dict], revision: str) -> str:
-    lines = [f"| method | maze | setting | before ({revision}) | after | shift / pooled std |", "|---|---|---|---|---|---|"]
+    lines = [f"| method | column | setting | before ({revision}) | after | shift / pooled std |", "|---|---|---|---|---|---|"]
     for r in rows:
         shift = "" if math.isnan(r["shift"]) else f"{r['shift']:+.1f}"
-        lines.append(f"| {r['method']} | {r['maze']} | {r['setting']} | {_cell(r['before'])} | {_cell(r['after'])} "
+        lines.append(f"| {r['method']} | {r['column']} | {r['setting']} | {_cell(r['before'])} | {_cell(r['after'])} "
                      f"| {shift} |")
     return "\n".join(lines)
 

@@ -97,7 +97,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, see
           table_markdown(suite, table), ""]
     L += [f"## Aggregates: IQM and mean over {noun}s × seeds", "",
           f"Stratified bootstrap over runs within each {noun} ({reps} replicates, percentile 95 % CIs; our own numpy "
-          "implementation in bench/stats.py, rliable's definitions).", ""]
+          "implementation in bench/report/stats.py, rliable's definitions).", ""]
     if agg:
         L += [f"| Method | Setting | IQM [95% CI] | Mean [95% CI] | runs | {noun}s |", "|---|---|---|---|---|---|"]
         for a in agg:
@@ -157,13 +157,13 @@ def extra_metrics_markdown(suite: dict, records: list[dict]) -> list[str]:
     protocol = suite["settings"][0]["protocol"]
     for metric in suite.get("extra_metrics", []):
         out += [f"## {metric.replace('_', ' ').capitalize()} ({suite['settings'][0]['label']} runs)", "",
-                "| Method | " + " | ".join(suite.get("column_labels", {}).get(c, c) for c in suite["mazes"]) + " |",
-                "|---|" + "---|" * len(suite["mazes"])]
+                "| Method | " + " | ".join(suite.get("column_labels", {}).get(c, c) for c in suite["columns"]) + " |",
+                "|---|" + "---|" * len(suite["columns"])]
         for method in suite["methods"]:
             cells = []
-            for column in suite["mazes"]:
+            for column in suite["columns"]:
                 values = [float(r["metrics"][protocol][metric]) for r in records
-                          if r.get("algo") == method.get("algo") and r.get("maze") == column
+                          if r.get("method") == method["method"] and r.get("column") == column
                           and r.get("status") == "ok" and metric in (r.get("metrics") or {}).get(protocol, {})]
                 if not values:
                     cells.append("—")
@@ -180,8 +180,8 @@ def pictures_markdown(suite: dict, records: list[dict], results_dir: Path) -> li
     """One picture per method and column: the lowest seed's evaluation episodes, as its run drew them."""
     rows = []
     for method in suite["methods"]:
-        for column in suite["mazes"]:
-            runs = sorted((r for r in records if r.get("algo") == method.get("algo") and r.get("maze") == column
+        for column in suite["columns"]:
+            runs = sorted((r for r in records if r.get("method") == method["method"] and r.get("column") == column
                            and r.get("status") == "ok" and (r.get("pictures") or {}).get("rollouts")),
                           key=lambda r: r.get("seed", 0))
             if runs:
@@ -215,15 +215,13 @@ def _source(n_versions: int) -> str:
 
 
 def setting_markdown(suite: dict, records: list[dict]) -> list[str]:
-    """The suite's "What differs from the paper's setting" section: the ``DIFFERENCES`` rows of the experiment its
-    ``setting_notes`` names, as the runs recorded them (``runner.setting_differences``)."""
-    if not suite.get("setting_notes"):
-        return []
+    """The suite's "What differs from the paper's setting" section: the ``DIFFERENCES`` rows of its experiment (its
+    ``backend``), as the runs recorded them (``runner.setting_differences``)."""
     L = ["## What differs from the paper's setting", ""]
     rows, n = recorded_rows(records, "setting_differences")
     if rows is None:
-        return L + [f"No run records the setting's differences yet (`{suite['setting_notes']}`: `DIFFERENCES`).", ""]
-    return L + [f"{_source(n)} (`{suite['setting_notes']}`: `DIFFERENCES`)", "", deviations.markdown_table(rows), ""]
+        return L + [f"No run records the setting's differences yet (`{suite['backend']}`: `DIFFERENCES`).", ""]
+    return L + [f"{_source(n)} (`{suite['backend']}`: `DIFFERENCES`)", "", deviations.markdown_table(rows), ""]
 
 
 def deviations_markdown(suite: dict, records: list[dict]) -> list[str]:
@@ -231,12 +229,12 @@ def deviations_markdown(suite: dict, records: list[dict]) -> list[str]:
     L = ["## Deviations (each method's rows, as recorded with its runs)", ""]
     shown: dict[tuple, str] = {}
     for method in suite["methods"]:
-        algo = method.get("algo")
-        recs = [r for r in records if r.get("algo") == algo]
-        if not algo or not (recs or module_exists(algo, method.get("module"))):
+        name = method["method"]
+        recs = [r for r in records if r.get("method") == name]
+        if not (recs or module_exists(name)):
             continue
         label = method_label(method, recs)
-        L += [f"### {label} (`{algo}`)", ""]
+        L += [f"### {label} (`{name}`)", ""]
         rows, n = recorded_rows(recs, "deviations")
         if rows is None:
             L += ["No run of it records its deviation rows (none has run yet, or its records predate them: "

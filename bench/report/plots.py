@@ -69,13 +69,13 @@ def curves_figure(suite: dict, records: list[dict], maze: str, profile: str | No
     for ax, s in zip(axes[0], suite["settings"]):
         key = f"eval/{s['protocol']}/{metric}"
         for index, method in enumerate(suite["methods"]):
-            algo = method.get("algo")
+            algo = method["method"]
             if not algo or s["name"] not in method["settings"]:
                 continue
             color = f"C{index % 10}"  # one colour per method across all panels and figures
             points = defaultdict(list)
             for rec in records:
-                if rec.get("status") == "ok" and rec.get("algo") == algo and rec.get("maze") == maze:
+                if rec.get("status") == "ok" and rec.get("method") == algo and rec.get("column") == maze:
                     for row in rec.get("curve") or []:
                         v = row.get(key) if isinstance(row, dict) else None
                         if isinstance(v, (int, float)) and math.isfinite(v) and "step" in row:
@@ -104,7 +104,7 @@ def plot_curves(suite: dict, records: list[dict], out_dir: Path, profile: str) -
     """One PNG per maze (a panel per setting): mean ± sample std over seeds of ``eval/<protocol>/<metric>``."""
     plt = _plt()
     made = []
-    for maze in suite["mazes"]:
+    for maze in suite["columns"]:
         fig = curves_figure(suite, records, maze, profile)
         if fig is not None:
             path = out_dir / f"{profile}-curves-{maze}.png"
@@ -125,7 +125,7 @@ def bars_figure(suite: dict, agg: list[dict], seed: pd.DataFrame | None, profile
         val = np.array([a["iqm"].value for a in rows])
         err = np.array([[a["iqm"].value - a["iqm"].low for a in rows], [a["iqm"].high - a["iqm"].value for a in rows]])
         ax.bar(x, val, yerr=err, capsize=4, color="tab:blue", alpha=0.8, label="ours: IQM, 95% CI")
-        seed_avgs = [seed_average(seed, s["name"], suite["mazes"], a["method"]) for a in rows]
+        seed_avgs = [seed_average(seed, s["name"], suite["columns"], a["method"]) for a in rows]
         sx = [i for i, v in enumerate(seed_avgs) if v is not None]
         if sx:
             ax.scatter(sx, [seed_avgs[i] for i in sx], color="tab:red", marker="D", zorder=3,

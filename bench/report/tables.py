@@ -11,12 +11,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.core.config import PROFILES
+from algos import registry
+from bench.core.config import PROFILE_NAMES
 from bench.suites import suite as suites
 from bench.report import stats
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
-PROFILE_ORDER = PROFILES  # the report's order of profiles: bench.core.config's (largest budget first)
+PROFILE_ORDER = PROFILE_NAMES  # the report's order of profiles: bench.core.config's (largest budget first)
 BOOTSTRAP_REPS = 5000
 
 
@@ -97,35 +98,36 @@ def seed_average(seed: pd.DataFrame | None, setting: str, mazes: list[str], meth
     return float(np.mean([v[0] for v in vals]))
 
 
-def module_exists(algo: str | None, module: str | None = None) -> bool:
-    """Whether the method's module file exists (``module``, else the registry's; algos/__init__.py imports none)."""
-    module = suites.method_module(algo, module) if algo else None
+def module_exists(method: str) -> bool:
+    """Whether the method is in the registry and its module file exists (nothing is imported)."""
+    if method not in registry.METHODS:
+        return False
     try:
-        return module is not None and importlib.util.find_spec(module) is not None
+        return importlib.util.find_spec(registry.METHODS[method].module) is not None
     except (ImportError, ValueError):
         return False
 
 
 # ------------------------------------------------------------------------------------------------------ tidy CSV
 def tidy(records: list[dict], suite: dict) -> pd.DataFrame:
-    by_algo = {m["algo"]: m["display"] for m in suite["methods"] if m.get("algo")}
+    displays = {m["method"]: m["display"] for m in suite["methods"]}
     rows = []
     for rec in records:
         if rec.get("status") != "ok":
             continue
-        method = (rec.get("runner") or {}).get("method") or by_algo.get(rec.get("algo"), rec.get("algo"))
+        display = (rec.get("runner") or {}).get("display") or displays.get(rec.get("method"), rec.get("method"))
         for proto, metrics in (rec.get("metrics") or {}).items():
             if not isinstance(metrics, dict):
                 continue
             for metric, value in metrics.items():
                 if isinstance(value, bool) or not isinstance(value, (int, float)):
                     continue
-                rows.append({"suite": suite["name"], "method": method, "algo": rec.get("algo"),
-                             "maze": rec.get("maze"), "profile": rec.get("profile"), "seed": rec.get("seed"),
+                rows.append({"suite": suite["name"], "display": display, "method": rec.get("method"),
+                             "column": rec.get("column"), "profile": rec.get("profile"), "seed": rec.get("seed"),
                              "protocol": proto, "metric": metric, "value": float(value),
                              "config_hash": suites.record_hash(rec), "wall_time_s": rec.get("wall_time_s"),
                              "record": rec.get("_path")})
-    cols = ["suite", "method", "algo", "maze", "profile", "seed", "protocol", "metric", "value", "config_hash",
+    cols = ["suite", "display", "method", "column", "profile", "seed", "protocol", "metric", "value", "config_hash",
             "wall_time_s", "record"]
     return pd.DataFrame(rows, columns=cols)
 
@@ -155,7 +157,7 @@ def evaluation_se(per_run_se: list[float]) -> float:
 def scores(records: list[dict], algo: str, maze: str, protocol: str, metric: str) -> list[float]:
     out = []
     for rec in records:
-        if rec.get("status") == "ok" and rec.get("algo") == algo and rec.get("maze") == maze:
+        if rec.get("status") == "ok" and rec.get("method") == algo and rec.get("column") == maze:
             v = ((rec.get("metrics") or {}).get(protocol) or {}).get(metric)
             if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
                 out.append(float(v))
@@ -180,7 +182,7 @@ def method_label(method: dict, records: list[dict]) -> str:
     several values among the runs are joined with "/"), else its ``display`` (the seed table's name for it): also
     when it has no records, or a record lacks one of the keys."""
     template = method.get("label")
-    recs = [r for r in records if r.get("algo") == method.get("algo") and isinstance(r.get("config"), dict)]
+    recs = [r for r in records if r.get("method") == method["method"] and isinstance(r.get("config"), dict)]
     if not template or not recs:
         return method["display"]
     fields = {}
@@ -201,14 +203,14 @@ def row_label(method: dict, records: list[dict]) -> str:
 def build_table(suite: dict, records: list[dict], seed: pd.DataFrame | None) -> dict:
     """The main table as data: ``rows[method] = {column: cell}``; columns = (setting, maze) and (setting, "avg")."""
     metric = suite.get("metric", "normalized_d4rl")
-    mazes = suite["mazes"]
-    have_records = {rec.get("algo") for rec in records}
+    mazes = suite["columns"]
+    have_records = {rec.get("method") for rec in records}
     table: dict = {"columns": [], "rows": {}, "best": {}}
     for s in suite["settings"]:
         table["columns"] += [(s["name"], m) for m in mazes] + [(s["name"], "avg")]
     for method in suite["methods"]:
-        algo = method.get("algo")
-        if not algo or not (module_exists(algo, method.get("module")) or algo in have_records):
+        algo = method["method"]
+        if not algo or not (module_exists(algo) or algo in have_records):
             status = "not implemented"
         elif algo not in have_records:
             status = "no runs"
@@ -227,8 +229,8 @@ def build_table(suite: dict, records: list[dict], seed: pd.DataFrame | None) -> 
                     vals = scores(records, algo, maze, s["protocol"], metric)
                     mu, sd, n = cell_stats(vals)
                     eval_se = evaluation_se(scores(records, algo, maze, s["protocol"], f"{metric}_se"))
-                    n_failed = sum(1 for r in records if r.get("status") == "failed" and r.get("algo") == algo
-                                   and r.get("maze") == maze)
+                    n_failed = sum(1 for r in records if r.get("status") == "failed" and r.get("method") == algo
+                                   and r.get("column") == maze)
                     kind = "value" if n else (f"failed ({n_failed} run{'s' if n_failed != 1 else ''})"
                                               if n_failed else "no runs")
                     cell = {"kind": kind, "mean": mu, "std": sd, "n": n, "seed": sv, "values": vals,
@@ -308,19 +310,19 @@ def aggregate_rows(suite: dict, records: list[dict], reps: int = BOOTSTRAP_REPS)
     metric = suite.get("metric", "normalized_d4rl")
     out = []
     for method in suite["methods"]:
-        algo = method.get("algo")
+        algo = method["method"]
         if not algo:
             continue
         for s in suite["settings"]:
             if s["name"] not in method["settings"]:
                 continue
-            per_maze = [scores(records, algo, maze, s["protocol"], metric) for maze in suite["mazes"]]
+            per_maze = [scores(records, algo, maze, s["protocol"], metric) for maze in suite["columns"]]
             if not any(per_maze):
                 continue
             out.append({"method": method["display"], "label": method_label(method, records), "setting": s["name"],
                         "iqm": stats.stratified_bootstrap_ci(per_maze, stats.iqm, reps=reps),
                         "mean": stats.stratified_bootstrap_ci(per_maze, stats.mean, reps=reps),
-                        "mazes": [m for m, v in zip(suite["mazes"], per_maze) if v]})
+                        "mazes": [m for m, v in zip(suite["columns"], per_maze) if v]})
     return out
 
 

@@ -52,10 +52,10 @@ def _grid(values: list, grid: dict) -> np.ndarray:
 def plot_heatmaps(suite: dict, by_method: dict[str, list[dict]], out: Path, profile: str) -> Path | None:
     """Rows: the three goals; columns: −V* and each method's −(learned distance) of its lowest seed, over
     (velocity →, position ↑) as the paper draws them, each panel on its own colour scale."""
-    methods = [m for m in suite["methods"] if by_method.get(m["algo"])]
+    methods = [m for m in suite["methods"] if by_method.get(m["method"])]
     if not methods:
         return None
-    first = {m["algo"]: min(by_method[m["algo"]], key=lambda r: r["seed"]) for m in methods}
+    first = {m["method"]: min(by_method[m["method"]], key=lambda r: r["seed"]) for m in methods}
     reference = next(iter(first.values()))["arrays"]
     grid = reference["grid"]
     extent = (-0.07, 0.07, -1.2, 0.6)
@@ -64,7 +64,7 @@ def plot_heatmaps(suite: dict, by_method: dict[str, list[dict]], out: Path, prof
                              squeeze=False)
     for row, (goal, goal_label) in enumerate(PICTURE_GOALS):
         panels = [("ground truth −V*", reference[goal]["truth"])]
-        panels += [(f"{m['display']} (seed {first[m['algo']]['seed']})", first[m["algo"]]["arrays"][goal]["learned"])
+        panels += [(f"{m['display']} (seed {first[m['method']]['seed']})", first[m["method"]]["arrays"][goal]["learned"])
                    for m in methods]
         for col, (title, values) in enumerate(panels):
             ax = axes[row][col]
@@ -97,7 +97,7 @@ def plot_curves(suite: dict, by_method: dict[str, list[dict]], out: Path, profil
     drawn = False
     for m in suite["methods"]:
         points: dict[int, list[float]] = {}
-        for rec in by_method.get(m["algo"], []):
+        for rec in by_method.get(m["method"], []):
             # one value per step and run: the final all-pairs point replaces the loop's 64-goal point of that step
             per_step = {int(p["step"]): float(p[key]) for p in rec.get("curve") or [] if isinstance(p.get(key), (int, float))}
             for step, value in per_step.items():
@@ -129,13 +129,13 @@ def plot_curves(suite: dict, by_method: dict[str, list[dict]], out: Path, profil
 
 def plot_paths(suite: dict, by_method: dict[str, list[dict]], out: Path, profile: str) -> Path | None:
     """Each method's greedy paths (lowest seed) from MountainCar's start cells, over −V*(·, hilltop)."""
-    methods = [m for m in suite["methods"] if by_method.get(m["algo"])]
+    methods = [m for m in suite["methods"] if by_method.get(m["method"])]
     if not methods:
         return None
     plt = _plt()
     fig, axes = plt.subplots(1, len(methods), figsize=(2.6 * len(methods), 3.2), squeeze=False)
     for ax, m in zip(axes[0], methods):
-        rec = min(by_method[m["algo"]], key=lambda r: r["seed"])
+        rec = min(by_method[m["method"]], key=lambda r: r["seed"])
         arrays, grid = rec["arrays"], rec["arrays"]["grid"]
         ax.imshow(np.ma.masked_invalid(-_grid(arrays["hilltop"]["truth"], grid)), origin="lower", aspect="auto",
                   extent=(-0.07, 0.07, -1.2, 0.6), cmap="Greys", alpha=0.6)
@@ -168,9 +168,9 @@ def plot_paths(suite: dict, by_method: dict[str, list[dict]], out: Path, profile
 
 def verdict(suite: dict, by_method: dict[str, list[dict]]) -> list[str]:
     """Whether the seed's claim holds here, from the numbers: QRL's Spearman against every other method's."""
-    stats = {m["algo"]: cell_stats([v for r in by_method.get(m["algo"], []) if (v := _metric(r, "spearman")) is not None])
+    stats = {m["method"]: cell_stats([v for r in by_method.get(m["method"], []) if (v := _metric(r, "spearman")) is not None])
              for m in suite["methods"]}
-    names = {m["algo"]: m["display"] for m in suite["methods"]}
+    names = {m["method"]: m["display"] for m in suite["methods"]}
     qrl = suite.get("claim_method")
     if not qrl or stats.get(qrl, (0, 0, 0))[2] == 0:
         return []
@@ -197,7 +197,7 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, res
     failed = [r for r in records if r.get("status") == "failed"]
     by_method: dict[str, list[dict]] = {}
     for rec in ok:
-        by_method.setdefault(rec.get("algo"), []).append(rec)
+        by_method.setdefault(rec.get("method"), []).append(rec)
     optimal = sorted({v for r in ok if (v := _metric(r, "optimal_steps")) is not None})
     L = header_lines(suite, profile, records, results_dir, other_profiles)
     L += [f"- generated {time.strftime('%Y-%m-%d %H:%M:%S %Z')} from result records only", ""]
@@ -212,13 +212,13 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, res
     means = {c[0]: {a: cell_stats([v for r in recs if (v := _metric(r, c[0])) is not None])[0]
                     for a, recs in by_method.items()} for c in COLUMNS}
     for m in suite["methods"]:
-        recs = by_method.get(m["algo"], [])
+        recs = by_method.get(m["method"], [])
         cells = []
         for key, _, digits, higher in COLUMNS:
             values = [v for r in recs if (v := _metric(r, key)) is not None]
             text = _cell(values, digits)
             finite = {a: v for a, v in means[key].items() if np.isfinite(v)}
-            if values and finite and means[key].get(m["algo"]) == (max if higher else min)(finite.values()):
+            if values and finite and means[key].get(m["method"]) == (max if higher else min)(finite.values()):
                 text = f"**{text}**"
             cells.append(text)
         L.append(f"| {m['display']} | " + " | ".join(cells) + f" | {m.get('paper_finding', '—')} |")

@@ -141,7 +141,7 @@ class LocalPoolExecutor(Executor):
         # ``grace_s`` to unwind by themselves; then SIGINT the rest, so a run can save its checkpoint on
         # KeyboardInterrupt (bench.experiments.maze2d does when checkpoint_every > 0), for up to ``interrupt_s``; then terminate.
         # In-flight runs leave no record (they are rerun next time); finished records are already on disk.
-        procs = list(getattr(self._pool, "_processes", {}).values())
+        procs = list((self._pool._processes or {}).values())  # ProcessPoolExecutor keeps its workers here
         self._pool.shutdown(wait=False, cancel_futures=True)
         _join_all(procs, grace_s)
         for p in procs:

@@ -1,12 +1,12 @@
-"""``bench sweep``: run a suite (methods x mazes x seeds at one profile) as independent, resumable jobs.
+"""``bench sweep``: run a suite (methods x columns x seeds at one profile) as independent, resumable jobs.
 
-A *run* is ``(algo, maze, seed, profile)``: one training run evaluated under every protocol its suite needs (the
+A *run* is ``(method, column, seed, profile)``: one training run evaluated under every protocol its suite needs (the
 runner sets them through the override ``eval.protocols=[...]``). One run is one pure job: resolved config in, one
-record out, written atomically to ``<results>/runs/<suite>/<algo>/<maze>/<profile>-seed<k>.json``
+record out, written atomically to ``<results>/runs/<suite>/<method>/<column>/<profile>-seed<k>.json``
 (docs/interfaces.md). The runner adds two keys to the record: ``config_hash`` (sha256 of the canonical JSON of the
-resolved config it passed to the job) and ``runner`` (suite, method, protocols, overrides, the sweep command, the
-method's deviation rows and, for a suite with ``setting_notes``, its experiment's setting differences, both as
-``bench.core.deviations`` dicts, so the report needs nothing but records).
+resolved config it passed to the job) and ``runner`` (suite, display name, protocols, overrides, the sweep command,
+the method's deviation rows and the experiment's setting differences, both as ``bench.core.deviations`` dicts, so
+the report needs nothing but records).
 
 Resuming: before submitting, every planned run's record is classified (``bench.suites.suite.classify_record``:
 ok records are kept, stale / schema / corrupt records are moved aside and rerun, missing ones run). A failed
@@ -16,16 +16,16 @@ Before any work the results folder is checked for room and write access (``bench
 
 Interrupting (Ctrl-C) or a crash of the runner loses only runs in flight: every finished run's record is on disk.
 The job function and the config resolver are injectable (``Backend``), which is how tests drive the mechanics with a
-fake job. A suite names its experiment module as its backend (``"backend": "bench.experiments.vip"`` for the
-VIP table); without one it runs ``bench.experiments.maze2d`` on the maze datasets. A suite's columns are its
-``"mazes"``, or its ``"tasks"`` (``column_noun`` "task"): either way they become ``RunSpec.maze`` and the ``<maze>``
-folder of the record path, so the runner and the report treat both alike.
+fake job. A suite names its experiment module as its backend (``"backend"``, e.g. ``bench.experiments.vip``); its
+columns (``"columns"``: mazes, Fetch tasks, layouts) become ``RunSpec.column`` and the ``<column>`` folder of the
+record path, so the runner and the report treat every table alike. What a method needs from other runs comes from
+the method registry (``algos.registry``), never from the suite file.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import errno
+import functools
 import importlib
 import importlib.util
 import json
@@ -34,18 +34,19 @@ import shlex
 import statistics
 import sys
 import time
-import traceback
 from pathlib import Path
 from typing import Any, Callable
 
+from algos import registry
 from bench.core import deviations as deviations_data
-from bench.core.artifacts import ArtifactError
+from bench.core import progress as run_progress
 from bench.core.records import (RUN_DISK_BYTES, RecordNotWritten, canonical, check_writable, code_version,
-                                config_hash, package_versions, read_record, write_json_atomic, write_record)
+                                config_hash, read_record, write_json_atomic, write_record)
+from bench.core.run import cause_of, failure, interrupted, record_start
 from bench.suites import executors as ex
 from bench.suites.suite import (CLI, UsageError, available_suites, check_profile, classify_record, current_schema,
                                 failed_verdict, load_suite, method_protocols, parse_seeds,
-                                record_hash, record_path, select_mazes, select_methods, supersede,
+                                record_hash, record_path, select_columns, select_methods, supersede,
                                 kept_weights_problem)
 from bench.suites.ui import SweepUI
 
@@ -58,9 +59,9 @@ class RunSpec:
     """Everything one job needs (picklable; crosses process / cluster boundaries)."""
 
     suite: str
-    method: str
-    algo: str
-    maze: str
+    display: str  # the suite's row label
+    method: str  # the registry name
+    column: str
     profile: str
     seed: int
     protocols: list[str]
@@ -72,19 +73,19 @@ class RunSpec:
     job: str = DEFAULT_JOB
     sys_path: list[str] = dataclasses.field(default_factory=lambda: [ex.REPO_ROOT])
     runner_meta: dict = dataclasses.field(default_factory=dict)
-    needs: dict = dataclasses.field(default_factory=dict)  # {algo: (record_path, config_hash)} it runs on
+    needs: dict = dataclasses.field(default_factory=dict)  # {method: (record_path, config_hash)} it runs on
     weight: float = 1.0  # the method's relative run time (the suite's "schedule_weight"): heavier runs start first
 
     @property
     def key(self) -> str:
-        return f"{self.algo}/{self.maze}/seed{self.seed}"
+        return f"{self.method}/{self.column}/seed{self.seed}"
 
 
-def _import_callable(target: str | Callable) -> Callable:
+def import_callable(target: str | Callable) -> Callable:
     if callable(target):
         return target
     module, _, attr = target.partition(":")
-    return getattr(importlib.import_module(module), attr)
+    return vars(importlib.import_module(module))[attr]
 
 
 def summarize(rec: dict) -> dict:
@@ -101,23 +102,12 @@ def summarize(rec: dict) -> dict:
             "resumed_from_step": int(rec.get("resumed_from_step") or 0)}
 
 
-def failed_record(spec: RunSpec, reason: str, wall_time_s: float, step: int | None = None,
-                  cause: str = "run") -> dict:
-    """A failed record written by the runner; ``cause`` (``bench.suites.suite.FAILURE_CAUSES``) decides whether a
-    plain sweep reruns it."""
-    return {"schema": current_schema(), "status": "failed", "algo": spec.algo, "maze": spec.maze,
-            "profile": spec.profile, "seed": spec.seed, "config": spec.cfg, "metrics": {}, "curve": [],
-            "failure": {"step": step, "reason": reason, "cause": cause}, "versions": package_versions(),
-            "device": "cpu", "threads": spec.threads, "wall_time_s": wall_time_s}
-
-
-def failure_cause_of(error: BaseException) -> str:
-    """The cause (``bench.suites.suite.FAILURE_CAUSES``) of a job's exception."""
-    if isinstance(error, ArtifactError):
-        return "inputs"
-    if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
-        return "disk"
-    return "run"
+def failed_record(spec: RunSpec, entry: dict, wall_time_s: float) -> dict:
+    """A failed record written by the runner (the job raised outside its run, or its process was lost);
+    ``entry`` is its ``failure`` (``bench.core.run.failure``), whose cause decides whether a plain sweep reruns it."""
+    record = record_start(spec.suite, spec.method, spec.column, spec.profile, spec.seed, spec.cfg, "cpu", spec.threads)
+    record.update(status="failed", failure=entry, wall_time_s=wall_time_s)
+    return record
 
 
 def save_stamped(spec: RunSpec, rec: dict) -> dict:
@@ -135,7 +125,8 @@ def execute(spec: RunSpec) -> dict:
     """The job: set threads, run ``spec.job(cfg, record_path)``, stamp the record, write it atomically.
 
     An exception inside the job becomes a ``failed`` record (with the traceback); KeyboardInterrupt / SystemExit are
-    not caught, so an interrupted run leaves no record and is simply run again next time.
+    not caught, and neither is an error caused by a KeyboardInterrupt (``bench.core.run.interrupted``), so an
+    interrupted run leaves no record and is simply run again next time.
     """
     for p in reversed(spec.sys_path):
         if p not in sys.path:
@@ -149,9 +140,12 @@ def execute(spec: RunSpec) -> dict:
     except ImportError:  # pragma: no cover - torch is a dependency
         pass
     path = Path(spec.record_path)
+    progress_file = Path(run_progress.path_for(path))  # the step and phase the sweep's display shows
+    progress_file.unlink(missing_ok=True)  # a killed run's leftover
+    os.environ[run_progress.ENV] = str(progress_file)
     t0 = time.time()
     try:
-        fn = _import_callable(spec.job)
+        fn = import_callable(spec.job)
         kwargs = {"quiet": True} if _accepts(fn, "quiet") else {}  # the runner's display, not one bar per run
         rec = fn(spec.cfg, str(path), **kwargs)
         if not isinstance(rec, dict):
@@ -165,14 +159,18 @@ def execute(spec: RunSpec) -> dict:
             write_json_atomic(e.kept, kept)
         return dict(summarize(kept or {}), status="not written", wall_time_s=time.time() - t0, reason=str(e))
     except Exception as e:  # noqa: BLE001 - every failure becomes a record
-        tb = traceback.format_exc(limit=8)
-        rec = failed_record(spec, f"{type(e).__name__}: {e}\n{tb}", time.time() - t0, cause=failure_cause_of(e))
+        if interrupted(e):
+            raise KeyboardInterrupt(f"{spec.key} interrupted") from e
+        rec = failed_record(spec, failure(e), time.time() - t0)
+    finally:
+        os.environ.pop(run_progress.ENV, None)
+        progress_file.unlink(missing_ok=True)
     rec.setdefault("wall_time_s", time.time() - t0)
     return save_stamped(spec, rec)
 
 
 def runner_stamp(spec: RunSpec) -> dict:
-    return dict(spec.runner_meta, config_hash=spec.config_hash, suite=spec.suite, method=spec.method,
+    return dict(spec.runner_meta, config_hash=spec.config_hash, suite=spec.suite, display=spec.display,
                 protocols=spec.protocols, overrides=spec.overrides, threads=spec.threads, job=str(spec.job),
                 host=os.uname().nodename, finished_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
 
@@ -193,29 +191,38 @@ DEFAULT_BACKEND = "bench.experiments.maze2d"
 
 @dataclasses.dataclass
 class Backend:
-    """The pieces the runner calls (tests swap in fakes). An experiment module is a backend: it defines
-    ``resolve(method, column, profile, seed, overrides) -> cfg``, ``run(cfg, record_path, quiet) -> record``,
-    ``implemented(method) -> (ok, reason)``, ``prepare(specs, console)`` (build the data the runs need) and
-    ``deviations(method) -> rows`` (the method's deviation rows as dicts, recorded with each run)."""
+    """The pieces the runner calls (tests swap in fakes). An experiment module is a backend: it defines ``SUITE``,
+    ``DIFFERENCES`` (its setting's rows), ``resolve(method, column, profile, seed, overrides) -> cfg``,
+    ``run(cfg, record_path, quiet) -> record`` and ``prepare(specs, console)`` (build the data the runs need); which
+    methods it serves and their deviation rows come from the registry (docs/interfaces.md)."""
 
     resolve: Callable[..., dict]
     job: str | Callable
-    implemented: Callable[[str | None], tuple[bool, str]]
+    implemented: Callable[[str], tuple[bool, str]]
     prepare: Callable[[list, Any], None]
     deviations: Callable[[str], list[dict]]
+    differences: list[dict]
 
     @classmethod
     def of_module(cls, name: str) -> "Backend":
         module = importlib.import_module(name)
-        return cls(resolve=module.resolve, job=f"{name}:run", implemented=module.implemented, prepare=module.prepare,
-                   deviations=module.deviations)
+        return cls(resolve=module.resolve, job=f"{name}:run", implemented=functools.partial(implemented, module.SUITE),
+                   prepare=module.prepare, deviations=deviations_of,
+                   differences=deviations_data.to_dicts(module.DIFFERENCES))
 
 
-def setting_differences(suite: dict) -> list[dict] | None:
-    """The ``DIFFERENCES`` rows of the module the suite's ``setting_notes`` names (as dicts), else None."""
-    if not suite.get("setting_notes"):
-        return None
-    return deviations_data.to_dicts(importlib.import_module(suite["setting_notes"]).DIFFERENCES)
+def implemented(suite: str, method: str) -> tuple[bool, str]:
+    """``(True, "")`` for a method of ``suite`` in the registry whose module imports, else ``(False, why)``."""
+    try:
+        registry.get(method, suite).load()
+    except (ImportError, ValueError) as e:
+        return False, f"not implemented ({type(e).__name__}: {e})"
+    return True, ""
+
+
+def deviations_of(method: str) -> list[dict]:
+    """The method's deviation rows as a record holds them."""
+    return deviations_data.to_dicts(registry.get(method).deviations())
 
 
 def suite_backend(suite: dict) -> Backend:
@@ -233,74 +240,76 @@ class Plan:
     not_implemented: list[tuple[str, str]]  # (display, reason)
 
 
+def needs_of(method: str) -> tuple[str, ...]:
+    """The methods whose runs ``method`` uses (the registry's ``needs``; none for a name it does not know)."""
+    return registry.METHODS[method].needs if method in registry.METHODS else ()
+
+
 def with_dependencies(suite: dict, methods: list[dict]) -> list[dict]:
-    """``methods`` and, first, every method they declare in ``"needs"`` (the suite's method of that algo), so a
-    dependency the user did not select is still planned and run first when its record is missing."""
-    by_algo = {m["algo"]: m for m in suite["methods"] if m.get("algo")}
+    """``methods`` and, first, every method they need (the registry's ``needs``: the suite's row of that method), so
+    a dependency the user did not select is still planned and run first when its record is missing."""
+    by_name = {m["method"]: m for m in suite["methods"]}
     ordered: list[dict] = []
 
     def add(method: dict, chain: tuple = ()) -> None:
-        for dep in method.get("needs", []):
-            if dep not in by_algo:
+        for dep in needs_of(method["method"]):
+            if dep not in by_name:
                 raise UsageError(f"suite {suite['name']}: {method['display']} needs {dep!r}, which is not a method "
-                                 f"of the suite; valid: {', '.join(by_algo)}")
+                                 f"of the suite; valid: {', '.join(by_name)}")
             if dep in chain:
                 raise UsageError(f"suite {suite['name']}: circular needs {' -> '.join(chain + (dep,))}")
-            add(by_algo[dep], chain + (dep,))
+            add(by_name[dep], chain + (dep,))
         if method not in ordered:
             ordered.append(method)
 
     for method in methods:
-        add(method, (method.get("algo"),))
+        add(method, (method["method"],))
     return ordered
 
 
-def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict], mazes: list[str],
+def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict], columns: list[str],
                overrides: list[str], results_dir: str, backend: Backend, threads: int = 1,
                command: str = "") -> Plan:
     specs, missing = [], []
     planned: dict[tuple, RunSpec] = {}
     code = code_version()
-    setting = setting_differences(suite)
-    for method in with_dependencies(suite, methods):
-        ok, reason = backend.implemented(method.get("algo"))
+    for row in with_dependencies(suite, methods):
+        name = row["method"]
+        ok, reason = backend.implemented(name)
         if not ok:
-            missing.append((method["display"], reason))
+            missing.append((row["display"], reason))
             continue
-        algo = method["algo"]
-        protocols = method_protocols(suite, method)
+        protocols = method_protocols(suite, row)
         run_overrides = list(overrides) + [protocols_override(protocols), f"threads={int(threads)}"]
-        meta = {"command": command, "deviations": backend.deviations(algo), "code": code}
-        if setting is not None:
-            meta["setting_differences"] = setting
-        for maze in mazes:
+        meta = {"command": command, "deviations": backend.deviations(name), "code": code,
+                "setting_differences": backend.differences}
+        for column in columns:
             for seed in seeds:
                 try:
-                    cfg = backend.resolve(algo, maze, profile, seed, run_overrides)
+                    cfg = backend.resolve(name, column, profile, seed, run_overrides)
                 except (ValueError, KeyError) as e:
-                    raise UsageError(f"cannot resolve the config of {algo}/{maze}/{profile}/seed{seed}: {e}") from e
+                    raise UsageError(f"cannot resolve the config of {name}/{column}/{profile}/seed{seed}: {e}") from e
                 evc = cfg.get("eval") if isinstance(cfg, dict) else None
                 if isinstance(evc, dict) and list(evc.get("protocols", protocols)) != protocols:
                     raise RuntimeError(f"resolve() ignored {protocols_override(protocols)}: got {evc.get('protocols')}")
                 needs = {}
-                for dep in method.get("needs", []):
-                    if (dep, maze, seed) not in planned:
-                        raise UsageError(f"{algo}/{maze}/seed{seed} needs {dep}/{maze}/seed{seed}, which cannot be "
-                                         f"planned ({dict(missing).get(dep, 'not implemented')})")
-                    dep_spec = planned[(dep, maze, seed)]
+                for dep in needs_of(name):
+                    if (dep, column, seed) not in planned:
+                        raise UsageError(f"{name}/{column}/seed{seed} needs {dep}/{column}/seed{seed}, which cannot "
+                                         f"be planned ({dict(missing).get(dep, 'not implemented')})")
+                    dep_spec = planned[(dep, column, seed)]
                     needs[dep] = (dep_spec.record_path, dep_spec.config_hash)
                 if needs:  # the dependency's config is part of this run's; where its record lies is not
                     cfg["needs"] = {dep: h for dep, (_, h) in needs.items()}
                     cfg["inputs"] = {dep: path for dep, (path, _) in needs.items()}
                 spec = RunSpec(
-                    suite=suite["name"], method=method["display"], algo=algo, maze=maze, profile=profile,
+                    suite=suite["name"], display=row["display"], method=name, column=column, profile=profile,
                     seed=seed, protocols=protocols, overrides=list(overrides), cfg=canonical(cfg),
                     config_hash=config_hash(cfg),
-                    record_path=str(record_path(results_dir, suite["name"], algo, maze, profile, seed)),
-                    threads=threads, job=backend.job,
-                    runner_meta=dict(meta),
-                    needs=needs, weight=schedule_weight(method))
-                planned[(algo, maze, seed)] = spec
+                    record_path=str(record_path(results_dir, suite["name"], name, column, profile, seed)),
+                    threads=threads, job=backend.job, runner_meta=dict(meta), needs=needs,
+                    weight=schedule_weight(row))
+                planned[(name, column, seed)] = spec
                 specs.append(spec)
     return Plan(specs, missing)
 
@@ -308,7 +317,7 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
 def schedule_weight(method: dict) -> float:
     weight = method.get("schedule_weight", 1.0)
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight > 0:
-        raise UsageError(f"method {method.get('algo') or method['display']}: schedule_weight={weight!r}; valid: a "
+        raise UsageError(f"method {method['method']}: schedule_weight={weight!r}; valid: a "
                          "positive number (the method's run time relative to the suite's others)")
     return float(weight)
 
@@ -328,10 +337,10 @@ def past_run_times(spec: RunSpec) -> list[float]:
     return times
 
 
-def estimate_line(queue: list[RunSpec], jobs: int) -> str:
-    """The sweep's expected wall time before it starts: each run at the median of its method's finished records in
-    the same column and profile, started in queue order on ``jobs`` workers (runs side by side may slow each other;
-    dependencies are not waited for)."""
+def estimate(queue: list[RunSpec], jobs: int) -> tuple[float | None, str]:
+    """The sweep's expected wall time before it starts, in seconds (None: nothing to go by) and as a line: each run at
+    the median of its method's finished records in the same column and profile, started in queue order on ``jobs``
+    workers (runs side by side may slow each other; dependencies are not waited for)."""
     known, unknown, workers = 0, [], [0.0] * max(1, jobs)
     for spec in queue:
         times = past_run_times(spec)
@@ -342,14 +351,14 @@ def estimate_line(queue: list[RunSpec], jobs: int) -> str:
         soonest = min(range(len(workers)), key=workers.__getitem__)
         workers[soonest] += statistics.median(times)
     if not known:
-        return (f"estimate: none (no finished record of these {len(queue)} runs' method, column and profile to go "
-                "by)")
+        return None, (f"estimate: none (no finished record of these {len(queue)} runs' method, column and profile "
+                      "to go by)")
     line = (f"estimate: about {max(workers) / 60:,.0f} min of wall time on {len(workers)} worker(s) "
             f"({sum(workers) / 60:,.0f} min of run time), from finished records of the same method, column and "
             f"profile for {known} of the {len(queue)} runs")
     if unknown:
         line += f"; {len(unknown)} without any (e.g. {unknown[0]}) not counted"
-    return line
+    return max(workers), line
 
 
 def dependents_first(specs: list[RunSpec]) -> list[RunSpec]:
@@ -389,7 +398,7 @@ def unmet_needs(spec: RunSpec, schema: int) -> list[str]:
     for dep, (path, cfg_hash) in spec.needs.items():
         state, _ = classify_record(path, cfg_hash, schema)
         if state != "ok":
-            out.append(f"{dep}/{spec.maze}/seed{spec.seed} ({state})")
+            out.append(f"{dep}/{spec.column}/seed{spec.seed} ({state})")
     return out
 
 
@@ -493,8 +502,9 @@ def run_specs(specs: list[RunSpec], executor: ex.Executor, ui: SweepUI | None = 
                     if rec is not None and record_hash(rec) == spec.config_hash:
                         summary = summarize(rec)
                     else:
-                        summary = save_stamped(spec, failed_record(spec, f"executor: {type(e).__name__}: {e}", 0.0,
-                                                                   cause="process"))
+                        entry = {"phase": None, "step": None, "reason": f"executor: {type(e).__name__}: {e}",
+                                 "cause": "process", "traceback": ""}
+                        summary = save_stamped(spec, failed_record(spec, entry, 0.0))
                 results.append((spec, summary))
                 if ui:
                     ui.done(spec, summary)
@@ -510,12 +520,14 @@ def run_specs(specs: list[RunSpec], executor: ex.Executor, ui: SweepUI | None = 
 
 
 def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = None, methods: str | None = None,
-          mazes: str | None = None, overrides: list[str] | None = None, results_dir: str = "results",
+          columns: str | None = None, overrides: list[str] | None = None, results_dir: str = "results",
           executor: str = "local", jobs: int | None = None, threads: int | None = None,
           ray_address: str | None = None, retry_failed: bool = False, fresh: bool = False,
           backend: Backend | None = None,
           console=None, progress: bool = True, on_result=None, command: str = "", timeout_min: int = 1440,
-          gpus_per_run: float = 0, slurm_partition: str | None = None, report: bool = True) -> SweepResult:
+          gpus_per_run: float = 0, slurm_partition: str | None = None) -> SweepResult:
+    """Plan, classify and run a suite's runs (module docstring); the report is the caller's (``bench sweep``
+    writes it after this returns)."""
     from rich.console import Console
 
     console = console or Console(stderr=True)
@@ -529,13 +541,13 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
         raise UsageError(str(error)) from None
     seed_list = parse_seeds(seeds, suite.get("default_seeds", (0, 1, 2))) if not isinstance(seeds, list) else seeds
     chosen_methods = select_methods(suite, methods)
-    chosen_mazes = select_mazes(suite, mazes)
+    chosen_columns = select_columns(suite, columns)
     overrides = list(overrides or [])
 
     # threads are needed in the specs; size jobs after we know how many runs remain
-    n_upper = len(chosen_methods) * len(chosen_mazes) * len(seed_list)
+    n_upper = len(chosen_methods) * len(chosen_columns) * len(seed_list)
     n_jobs, n_threads = ex.plan_resources(n_upper, jobs, threads)
-    plan = build_plan(suite, profile, seed_list, chosen_methods, chosen_mazes, overrides, results_dir, backend,
+    plan = build_plan(suite, profile, seed_list, chosen_methods, chosen_columns, overrides, results_dir, backend,
                       threads=n_threads, command=command)
     res = SweepResult(planned=len(plan.specs), not_implemented=plan.not_implemented)
     for display, reason in plan.not_implemented:
@@ -594,8 +606,10 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     n_jobs, _ = ex.plan_resources(max(1, len(todo)), n_jobs, n_threads)
     console.print(f"suite {suite['name']}, profile {profile}, seeds {seed_list}: {len(plan.specs)} runs planned, "
                   f"{res.skipped} already done, {len(todo)} to run")
+    estimate_s = None
     if todo:
-        console.print(estimate_line(dependents_first(todo), n_jobs), highlight=False)
+        estimate_s, line = estimate(dependents_first(todo), n_jobs)
+        console.print(line, highlight=False)
     if todo:
         try:
             check_writable(runs_folder, len(todo) * RUN_DISK_BYTES, what="--results-dir: folder")
@@ -613,7 +627,7 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
                                             ray_address=ray_address, timeout_min=timeout_min,
                                             gpus_per_run=gpus_per_run, slurm_partition=slurm_partition)
             console.print(f"executor: {executor_obj.describe()}")
-            with SweepUI(len(todo), console=console, enabled=progress) as ui:
+            with SweepUI(len(todo), console=console, enabled=progress, estimate_s=estimate_s) as ui:
                 results += run_specs(todo, executor_obj, ui=ui, on_result=on_result, schema=schema,
                                      on_blocked=blocked)
         except KeyboardInterrupt:
@@ -631,11 +645,6 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
                   + (f", {len(res.not_written)} finished but not written" if res.not_written else ""))
     for key, reason in res.not_written:
         console.print(f"[red]{key}: {reason}", highlight=False)
-    if report:
-        from bench.report import build as report_mod
-
-        out = report_mod.generate(suite["name"], results_dir, profile=profile, console=console)
-        console.print(f"report: {out['markdown']}  (tidy CSV: {out['csv']})")
     return res
 
 
@@ -646,8 +655,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--seeds", default=None,
                         help='a count ("3" = seeds 0,1,2), a list ("0,1,2"), a range ("0-4"); default: the suite\'s')
     parser.add_argument("--methods", default=None, help="comma list of registry names (qrl,gcbc) or display names")
-    parser.add_argument("--mazes", "--tasks", dest="mazes", default=None,
-                        help="comma list of the suite's columns, e.g. umaze,medium or reach,slide (default: all)")
+    parser.add_argument("--columns", default=None,
+                        help="comma list of the suite's columns (mazes, Fetch tasks, layouts), e.g. umaze,medium or "
+                             "reach,slide (default: all)")
     parser.add_argument("--jobs", type=int, default=None, help="runs side by side (default: cores // threads)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: 1)")
     parser.add_argument("--executor", default="local", choices=ex.EXECUTORS)
@@ -668,12 +678,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def sweep_command(args: argparse.Namespace) -> str:
     parts = ["sweep", "--suite", args.suite, "--profile", args.profile]
-    for flag, value in (("--seeds", args.seeds), ("--methods", args.methods), ("--mazes", args.mazes)):
+    for flag, value in (("--seeds", args.seeds), ("--methods", args.methods), ("--columns", args.columns)):
         if value:
             parts += [flag, str(value)]
     for o in args.overrides or []:
         parts += ["--set", o]
-    if getattr(args, "results_dir", "results") != "results":
+    if args.results_dir != "results":
         parts += ["--results-dir", args.results_dir]
     return CLI + " " + " ".join(shlex.quote(p) for p in parts)
 
@@ -683,20 +693,15 @@ def main(args: argparse.Namespace, backend: Backend | None = None, console=None,
 
     console = console or Console(stderr=True)
     try:
-        res = sweep(args.suite, args.profile, seeds=args.seeds, methods=args.methods, mazes=args.mazes,
+        res = sweep(args.suite, args.profile, seeds=args.seeds, methods=args.methods, columns=args.columns,
                     overrides=args.overrides, results_dir=args.results_dir, executor=args.executor, jobs=args.jobs,
                     threads=args.threads, ray_address=args.ray_address, retry_failed=args.retry_failed, fresh=args.fresh,
                     backend=backend, console=console, progress=not args.no_progress, on_result=on_result,
                     command=sweep_command(args), timeout_min=args.timeout_min, gpus_per_run=args.gpus_per_run,
-                    slurm_partition=args.slurm_partition, report=not args.no_report)
+                    slurm_partition=args.slurm_partition)
     except UsageError as e:
         console.print(f"[red]error: {e}")
         return 2
     if res.interrupted:
         return 130
     return 1 if res.failed or res.not_written else 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    p = add_arguments(argparse.ArgumentParser(prog="bench sweep"))
-    sys.exit(main(p.parse_args()))

@@ -1,5 +1,6 @@
-"""Suites as data: a suite file (bench/suites/<name>.json) names its methods, columns (mazes or tasks), settings
-and seed table. This module loads and selects from them, and knows where a run's record lives and what state it
+"""Suites as data: a suite file (bench/suites/<name>.json) names its rows (each a registry method with its display
+name, group and the seed's row), its columns (mazes, Fetch tasks, layouts: ``"columns"``, shown under
+``"column_noun"``), settings and seed table. This module loads and selects from them, and knows where a run's record lives and what state it
 is in (``classify_record``). It imports nothing heavy, so the runner and the reports both build on it.
 
 Record states (``classify_record``):
@@ -23,15 +24,15 @@ the dependency first (its record moved aside) rather than fail the run that need
 """
 from __future__ import annotations
 
-import importlib
 import json
 import os
 from pathlib import Path
 from typing import Iterable
 
-from bench.core.config import PROFILES  # noqa: F401  (the one list of profile names; re-exported for callers)
 from bench.core.artifacts import sha256_file
+from bench.core.config import PROFILE_NAMES
 from bench.core.records import SCHEMA_VERSION, config_hash, read_record
+from bench.core.run import FAILURE_CAUSES
 
 SUITES_DIR = Path(__file__).resolve().parent
 CLI = "python -m bench"  # bench/__main__.py -> bench.cli.main
@@ -56,14 +57,10 @@ def load_suite(name: str) -> dict:
         raise UsageError(f"unknown suite {name!r}; valid: {', '.join(available_suites())}")
     suite = json.loads(path.read_text())
     suite.setdefault("name", name)
-    suite.setdefault("profiles", list(PROFILES))  # a suite may run a subset of bench.core.config.PROFILES
-    unknown = [p for p in suite["profiles"] if p not in PROFILES]
+    suite.setdefault("profiles", list(PROFILE_NAMES))  # a suite may run a subset of them
+    unknown = [p for p in suite["profiles"] if p not in PROFILE_NAMES]
     if unknown:
-        raise UsageError(f"suite {name}: unknown profile(s) {unknown}; valid: {', '.join(PROFILES)}")
-    if "tasks" in suite:  # the columns of a task suite play the role of the mazes (RunSpec.maze, record folders)
-        suite.setdefault("mazes", list(suite["tasks"]))
-        suite.setdefault("column_noun", "task")
-    suite.setdefault("column_noun", "maze")
+        raise UsageError(f"suite {name}: unknown profile(s) {unknown}; valid: {', '.join(PROFILE_NAMES)}")
     for m in suite["methods"]:
         m.setdefault("settings", [s["name"] for s in suite["settings"]])
     return suite
@@ -84,23 +81,23 @@ def select_methods(suite: dict, spec: str | None) -> list[dict]:
         return list(methods)
     chosen = []
     for token in [t.strip() for t in spec.split(",") if t.strip()]:
-        match = [m for m in methods if token == m.get("algo") or token.lower() == m["display"].lower()]
+        match = [m for m in methods if token == m["method"] or token.lower() == m["display"].lower()]
         if not match:
-            valid = [m["algo"] for m in methods if m.get("algo")] + [f'"{m["display"]}"' for m in methods]
+            valid = [m["method"] for m in methods] + [f'"{m["display"]}"' for m in methods]
             raise UsageError(f"unknown method {token!r} in suite {suite['name']}; valid: {', '.join(valid)}")
         chosen.extend(m for m in match if m not in chosen)
     return chosen
 
 
-def select_mazes(suite: dict, spec: str | None) -> list[str]:
+def select_columns(suite: dict, spec: str | None) -> list[str]:
     if not spec:
-        return list(suite["mazes"])
-    mazes = [t.strip() for t in spec.split(",") if t.strip()]
-    for m in mazes:
-        if m not in suite["mazes"]:
-            raise UsageError(f"unknown {suite.get('column_noun', 'maze')} {m!r} in suite {suite['name']}; "
-                             f"valid: {', '.join(suite['mazes'])}")
-    return mazes
+        return list(suite["columns"])
+    columns = [t.strip() for t in spec.split(",") if t.strip()]
+    for c in columns:
+        if c not in suite["columns"]:
+            raise UsageError(f"unknown {suite['column_noun']} {c!r} in suite {suite['name']}; "
+                             f"valid: {', '.join(suite['columns'])}")
+    return columns
 
 
 def parse_seeds(spec: str | int | None, default: Iterable[int] = (0, 1, 2)) -> list[int]:
@@ -146,8 +143,8 @@ def check_profile(suite: dict, profile: str) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------ records
-def record_path(results_dir: str | os.PathLike, suite: str, algo: str, maze: str, profile: str, seed: int) -> Path:
-    return Path(results_dir) / "runs" / suite / algo / maze / f"{profile}-seed{seed}.json"
+def record_path(results_dir: str | os.PathLike, suite: str, method: str, column: str, profile: str, seed: int) -> Path:
+    return Path(results_dir) / "runs" / suite / method / column / f"{profile}-seed{seed}.json"
 
 
 def record_hash(rec: dict) -> str | None:
@@ -181,24 +178,10 @@ def classify_record(path: str | os.PathLike, cfg_hash: str | None, schema: int |
     return rec["status"], rec
 
 
-FAILURE_CAUSES = {
-    "inputs": "its data, demo set or a dependency's weights were missing or damaged (ArtifactError)",
-    "process": "its process or the executor was lost (killed, out of memory, cluster)",
-    "disk": "its results folder was full or not writable (checked again before it reruns)",
-    "run": "the run itself raised (a non-finite loss, a bug): the same config, data and code fail the same way",
-}
-
-
 def failure_cause(rec: dict) -> str:
-    """The failed record's cause (``FAILURE_CAUSES``); records written before causes were kept are read from
-    their reason."""
+    """The failed record's cause (``bench.core.run.FAILURE_CAUSES``), set where its error was raised."""
     failure = rec.get("failure") if isinstance(rec.get("failure"), dict) else {}
-    if failure.get("cause") in FAILURE_CAUSES:
-        return failure["cause"]
-    reason = str(failure.get("reason") or "")
-    if reason.startswith("ArtifactError"):
-        return "inputs"
-    return "process" if reason.startswith("executor:") else "run"
+    return failure["cause"] if failure.get("cause") in FAILURE_CAUSES else "run"
 
 
 def failed_verdict(rec: dict, code: str) -> tuple[bool, str]:
@@ -246,13 +229,3 @@ def supersede(path: Path, rec: dict | None) -> Path:
         k += 1
     os.replace(path, target)
     return target
-
-
-def method_module(algo: str | None, module: str | None = None) -> str | None:
-    """The module of a suite method: its ``"module"`` key when the suite gives one, else the algorithm registry's."""
-    if module or not algo:
-        return module
-    try:
-        return importlib.import_module("algos").ALGORITHMS[algo].split(":")[0]
-    except (ImportError, KeyError, AttributeError, ValueError):
-        return None

@@ -114,7 +114,7 @@ class SweepUI:
         return Group(*parts)
 
     def started(self, spec) -> None:
-        record_path = getattr(spec, "record_path", None)
+        record_path = vars(spec).get("record_path")
         self.running[spec.key] = (time.monotonic(), run_progress.path_for(record_path) if record_path else None)
         self.refresh()
 

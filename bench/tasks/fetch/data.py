@@ -54,9 +54,10 @@ import torch
 from tensordict import TensorDict
 
 from bench.core import artifacts
+from bench.core.artifacts import dataset_root, manifest_path  # noqa: F401  (manifest_path: for callers)
+from bench.core.config import check_profile  # noqa: F401  (for callers)
 from bench.core.artifacts import ArtifactError
 from bench.tasks.fetch import envs as fetch
-from bench.tasks.maze2d.datasets import dataset_root
 
 RECIPE = "vip-fetch-fixed-goal"
 RECIPE_VERSION = 1
@@ -85,7 +86,7 @@ DEMO_SEED_OFFSET = 0
 CORPUS_SEED_OFFSET = 500_000  # inside each task's block; demos use [0, 500k), the corpus [500k, 1M)
 EVAL_SEED_OFFSET = 900_000_000  # evaluation episodes (bench.experiments.vip), far from both
 
-PROFILES = {
+RECIPES = {
     # demos: successes per task (the failure task: its own counts); corpus: episodes per task per kind
     "paper": {"demos": {"n_success": 20, "failure_task": {"success": 10, "natural_failure": 10,
                                                           "decoy_failure": 10}},
@@ -108,11 +109,6 @@ def check_task(task: str) -> str:
     return task
 
 
-def check_profile(profile: str) -> str:
-    if profile not in PROFILES:
-        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
-    return profile
-
 
 def demo_name(task: str, profile: str, seed: int = 0) -> str:
     return f"vip-fetch-{check_task(task).replace('_', '')}-demos-{check_profile(profile)}-s{seed}"
@@ -126,16 +122,13 @@ def data_dir(name: str, root=None) -> Path:
     return dataset_root(root) / "vip" / name
 
 
-def manifest_path(name: str, root=None) -> Path:
-    return dataset_root(root) / "manifests" / f"{name}.json"
-
 
 def seed_block(task: str, data_seed: int, offset: int) -> int:
     return offset + data_seed * SEED_STRIDE + TASK_NAMES.index(check_task(task)) * TASK_STRIDE
 
 
 def demo_counts(task: str, profile: str) -> dict[str, int]:
-    spec = PROFILES[check_profile(profile)]["demos"]
+    spec = RECIPES[check_profile(profile)]["demos"]
     if task == FAILURE_TASK:
         return dict(spec["failure_task"])
     return {"success": spec["n_success"], "natural_failure": 0, "decoy_failure": 0}
@@ -305,7 +298,7 @@ def build_demos(task: str, profile: str = "quick", seed: int = 0, root=None, qui
 
 def corpus_plan(profile: str, seed: int = 0) -> list[tuple[str, str, int]]:
     """``[(task, kind, episode_seed), ...]`` of the corpus (seeds from the corpus range, distinct per episode)."""
-    spec = PROFILES[check_profile(profile)]["corpus"]
+    spec = RECIPES[check_profile(profile)]["corpus"]
     plan = []
     for task in TASK_NAMES:
         s = seed_block(task, seed, CORPUS_SEED_OFFSET)
@@ -444,7 +437,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m bench.tasks.fetch.data", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     b = sub.add_parser("build", help="build demo sets and/or the corpus")
-    b.add_argument("--profile", default="quick", choices=list(PROFILES))
+    b.add_argument("--profile", default="quick", choices=list(RECIPES))
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--what", default="all", choices=["all", "demos", "corpus"])
     b.add_argument("--tasks", default=",".join(TASK_NAMES))

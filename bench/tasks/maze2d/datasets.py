@@ -28,6 +28,7 @@ import torch
 from tensordict import TensorDict
 
 from bench.core import artifacts
+from bench.core.artifacts import manifest_path  # noqa: F401  (for callers)
 from bench.core.artifacts import ArtifactError
 from bench.tasks.maze2d import evaluate
 from bench.tasks.maze2d.envs import make_env, point_maze_step
@@ -71,9 +72,6 @@ def dataset_root(root: str | Path | None = None) -> Path:
 def minari_id(name: str) -> str:
     return f"{NAMESPACE}/{name}-v0"
 
-
-def manifest_path(name: str, root=None) -> Path:
-    return dataset_root(root) / "manifests" / f"{name}.json"
 
 
 def _hdf5_path(name: str, root=None) -> Path:

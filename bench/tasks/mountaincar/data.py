@@ -34,6 +34,8 @@ import torch
 from tensordict import TensorDict
 
 from bench.core import artifacts
+from bench.core.artifacts import dataset_root, manifest_path  # noqa: F401  (manifest_path: for callers)
+from bench.core.config import check_profile  # noqa: F401  (for callers)
 from bench.core.artifacts import ArtifactError
 from bench.tasks.mountaincar.envs import make_env
 from bench.tasks.mountaincar.mdp import ACTIONS, GRID, DiscreteMountainCar
@@ -41,7 +43,7 @@ from bench.tasks.mountaincar.mdp import ACTIONS, GRID, DiscreteMountainCar
 NAMESPACE = "gcrl"
 RECIPE = "discretised MountainCar, uniform random start cell and actions (bench.tasks.mountaincar.data)"
 RECIPE_VERSION = 1
-PROFILES: dict[str, dict] = {
+RECIPES: dict[str, dict] = {
     "paper": {"episodes": 4000, "episode_length": 50},
     "quick": {"episodes": 4000, "episode_length": 50},
     "smoke": {"episodes": 40, "episode_length": 50},
@@ -50,21 +52,13 @@ FLAT_KEYS = ("observation", ("next", "observation"), "cell", ("next", "cell"), "
              "episode", "step", "episode_end")
 
 
-def check_profile(profile: str) -> str:
-    if profile not in PROFILES:
-        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
-    return profile
-
 
 def dataset_name(profile: str, seed: int) -> str:
-    spec = PROFILES[check_profile(profile)]
+    spec = RECIPES[check_profile(profile)]
     g = GRID
     return (f"mountaincar-{g['n_position']}x{g['n_velocity']}r{g['action_repeat']}-random-"
             f"{spec['episodes']}x{spec['episode_length']}-s{int(seed)}")
 
-
-def manifest_path(name: str, root=None) -> Path:
-    return artifacts.dataset_root(root) / "manifests" / f"{name}.json"
 
 
 def hdf5_path(name: str, root=None) -> Path:
@@ -121,7 +115,7 @@ def build(profile: str, seed: int = 0, root=None, quiet: bool = False) -> dict:
     from minari.data_collector import EpisodeBuffer
     from rich.progress import Progress
 
-    spec = PROFILES[check_profile(profile)]
+    spec = RECIPES[check_profile(profile)]
     name = dataset_name(profile, seed)
     root = artifacts.dataset_root(root)
     target = root / NAMESPACE / f"{name}-v0"

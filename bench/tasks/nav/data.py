@@ -40,8 +40,9 @@ import torch
 from tensordict import TensorDict
 
 from bench.core import artifacts
+from bench.core.artifacts import dataset_root, manifest_path  # noqa: F401  (manifest_path: for callers)
+from bench.core.config import check_profile  # noqa: F401  (for callers)
 from bench.core.artifacts import ArtifactError
-from bench.tasks.maze2d.datasets import dataset_root
 from bench.tasks.nav.layouts import Layout, check_layout, get_layout
 
 RECIPE = "street-grid views + uniform random walks (bench.tasks.nav)"
@@ -49,17 +50,12 @@ RECIPE_VERSION = 1
 ARRAY_KEYS = ("images", "walks", "positions", "neighbours")
 LEARNER_KEYS = ("images", "walks")
 # Walks per data set as a multiple of the layout's node count, and their length in steps.
-PROFILES: dict[str, dict] = {
+RECIPES: dict[str, dict] = {
     "paper": {"walks_per_node": 0.4, "walk_length": 9},
     "quick": {"walks_per_node": 0.4, "walk_length": 9},
     "smoke": {"walks_per_node": 0.4, "walk_length": 9},
 }
 
-
-def check_profile(profile: str) -> str:
-    if profile not in PROFILES:
-        raise ValueError(f"unknown data profile {profile!r}; valid: {', '.join(PROFILES)}")
-    return profile
 
 
 def data_name(layout: str, profile: str, seed: int = 0) -> str:
@@ -69,9 +65,6 @@ def data_name(layout: str, profile: str, seed: int = 0) -> str:
 def data_dir(name: str, root=None) -> Path:
     return dataset_root(root) / "nav" / name
 
-
-def manifest_path(name: str, root=None) -> Path:
-    return dataset_root(root) / "manifests" / f"{name}.json"
 
 
 def build_command(name: str) -> str:
@@ -123,7 +116,7 @@ def build(layout_name: str, profile: str = "quick", seed: int = 0, root=None, qu
 
     started = time.perf_counter()
     layout = get_layout(layout_name)
-    spec = PROFILES[check_profile(profile)]
+    spec = RECIPES[check_profile(profile)]
     name = data_name(layout_name, profile, seed)
     renderer = PanoramaRenderer(layout)
     try:
