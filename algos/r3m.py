@@ -61,11 +61,11 @@ _ROWS = deviations.rows(
      "language head's width (``r3m/models/models_language.py`` ``LanguageReward``)",
      'CPU budget.'),
     ('``policy.steps = 5,000`` (quick) / ``100`` (smoke)', '20,000', 'CPU budget.'),
-    ('``repr.frame_law`` absent = ``"distinct"``: t0 < t1 < t2 uniform over distinct triples (quick, smoke)',
+    ('``repr.frame_law = "distinct"``: t0 < t1 < t2 uniform over distinct triples (quick, smoke)',
      '``r3m/utils/data_loaders.py`` ``R3MBuffer._sample``: s1 ~ randint(2, T), s0 ~ randint(1, s1), s2 ~ '
      'randint(s1, T+1) on 1-based frames, so s0 < s1 ≤ s2 = ``"authors"`` (paper)',
-     "Keeps the committed quick records' configs and behaviour."),
-    ('``repr.penalty_frames`` absent = 3: L1/L2 over s0, s1, s2 (quick, smoke)',
+     "The committed quick records were run with it, before the authors' law was read."),
+    ('``repr.penalty_frames = 3``: L1/L2 over s0, s1, s2 (quick, smoke)',
      'over all five encoded frames (``r3m/trainer.py``: ``alles`` = start, end, s0, s1, s2) = ``5`` (paper)',
      "As above; start / end are drawn with the authors' ``alpha: 0.2`` although no language term uses them."),
     ("frame indices 0-based: the authors' 1-based indices minus one",
@@ -85,14 +85,15 @@ __doc__ = deviations.docstring(__doc__, DEVIATIONS)
 PROFILES = {
     "paper": {"repr": {"steps": 2_000_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 2048, "num_negatives": 3,
                        "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 1000,
-                       # paper only, so quick / smoke keep their configs (and the committed records) unchanged:
-                       "frame_law": "authors", "penalty_frames": 5},
+                       "frame_law": "authors", "penalty_frames": 5, "center_crop": 1.0},
               "policy": {**_POLICY, "steps": 20_000}},
     "quick": {"repr": {"steps": 4_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 128, "num_negatives": 3,
-                       "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 200},
+                       "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 200,
+                       "frame_law": "distinct", "penalty_frames": 3, "center_crop": 1.0},
               "policy": {**_POLICY, "steps": 5_000}},
     "smoke": {"repr": {"steps": 200, "batch_size": 16, "lr": 3e-4, "embed_dim": 32, "num_negatives": 3,
-                       "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 50},
+                       "l1_weight": 1e-5, "l2_weight": 1e-5, "crop_scale": [0.2, 1.0], "log_every": 50,
+                       "frame_law": "distinct", "penalty_frames": 3, "center_crop": 1.0},
               "policy": {**_POLICY, "steps": 100}},
 }
 

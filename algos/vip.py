@@ -83,10 +83,10 @@ _ROWS = deviations.rows(
     ('"log E" as logsumexp − log N (all profiles)',
      "authors' ``log(1e-8 + mean(exp(·)))`` (``vip/trainer.py``)",
      'No 1e-8 term: the two agree to ~1e-8 relative.'),
-    ('no centre crop after the random crop (quick, smoke: ``repr.center_crop`` absent = 1)',
+    ('no centre crop after the random crop (quick, smoke: ``repr.center_crop = 1``)',
      'Resize(256) + CenterCrop(224) of every training sample after the 224-px crop (``vip/utils/data_loaders.py``'
      ' ``VIPBuffer.preprocess``) = ``repr.center_crop = 0.875`` (paper)',
-     "Keeps the committed quick records' configs and behaviour; a drop of 4 px per side on 64-px frames."),
+     "The committed quick records were run without it; it drops 4 px per side of 64-px frames."),
     ('crop and centre crop in one bilinear resample at sub-pixel positions; w, h clamped to the frame (all '
      'profiles)',
      'torchvision ``RandomResizedCrop``: integer boxes, 10 tries then a centre-crop fallback, then bilinear '
@@ -109,16 +109,17 @@ _POLICY = {"hidden": [256, 256], "lr": 1e-3, "batch_size": 32, "tau": 0.1, "tau_
 PROFILES = {
     "paper": {
         "repr": {**_REPR, "steps": 2_000_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 1024, "log_every": 1000,
-                 "center_crop": 224 / 256},  # paper only: quick / smoke keep their configs (and records) unchanged
+                 "center_crop": 224 / 256},
         "policy": {**_POLICY, "steps": 20_000},
     },
     "quick": {
         "repr": {**_REPR, "steps": 4_000, "indomain_steps": 2_000, "batch_size": 32, "lr": 1e-4, "embed_dim": 128,
-                 "log_every": 200},
+                 "log_every": 200, "center_crop": 1.0},
         "policy": {**_POLICY, "steps": 5_000},
     },
     "smoke": {
-        "repr": {**_REPR, "steps": 200, "batch_size": 16, "lr": 3e-4, "embed_dim": 32, "log_every": 50},
+        "repr": {**_REPR, "steps": 200, "batch_size": 16, "lr": 3e-4, "embed_dim": 32, "log_every": 50,
+                 "center_crop": 1.0},
         "policy": {**_POLICY, "steps": 100},
     },
 }

@@ -200,11 +200,21 @@ def _migrate_2_to_3(record: dict) -> dict:
     if isinstance(failure, dict) and "cause" not in failure:
         reason = str(failure.get("reason") or "")
         failure["cause"] = next((c for prefix, c in _FAILURE_PREFIXES_V3 if reason.startswith(prefix)), "run")
+    repr_cfg = (out.get("config") or {}).get("repr")
+    if out.get("suite") == "vip_offline_rl" and isinstance(repr_cfg, dict):  # the VIP table's implicit defaults
+        out["config"]["repr"] = {**repr_cfg, **{k: v for k, v in _VIP_DEFAULTS_V3[repr_cfg.get("kind")].items()
+                                                if k not in repr_cfg}}
+        out["config_hash"] = config_hash(out["config"])
+        if isinstance(out.get("runner"), dict) and "config_hash" in out["runner"]:
+            out["runner"]["config_hash"] = out["config_hash"]
     out["schema"] = 3
     first = [k for k in _ORDER_V3 if k in out]
     return {**{k: out[k] for k in first}, **{k: v for k, v in out.items() if k not in first}}
 
 
+# what the VIP table's code used where a profile had no value (now every profile states it)
+_VIP_DEFAULTS_V3 = {"r3m": {"frame_law": "distinct", "penalty_frames": 3, "center_crop": 1.0},
+                    "vip": {"center_crop": 1.0}, "none": {"center_crop": 1.0}}
 _ORDER_V3 = ("schema", "status", "suite", "method", "column", "profile", "seed", "config", "config_hash", "data",
              "metrics", "curve", "failure", "timing", "resumed_from_step", "versions", "device", "threads")
 

@@ -122,13 +122,18 @@ class Run:
         return self.record_path.with_name(self.record_path.name[:-len(".json")] + suffix)
 
 
-def execute(cfg: dict, record_path: str | Path, body: Callable[[Run], None], device: str) -> dict:
-    """Run ``body`` under the failure rule (module docstring), write the record atomically (a failed record never
-    replaces an existing one: ``bench.core.records.write_record``) and return it."""
+def execute(cfg: dict, record_path: str | Path, body: Callable[[Run, bool], None], device: str,
+            quiet: bool = True) -> dict:
+    """``body(run, quiet)`` with ``cfg["threads"]`` torch threads, under the failure rule (module docstring); the
+    record written atomically (a failed record never replaces an existing one: ``bench.core.records.write_record``)
+    and returned."""
+    import torch
+
+    torch.set_num_threads(int(cfg["threads"]))
     started = time.perf_counter()
     run = Run(cfg, record_path, device)
     try:
-        body(run)
+        body(run, quiet)
         run.record["status"] = "ok"
     except Exception as error:  # noqa: BLE001 - every failure becomes the run's failed record
         if interrupted(error):

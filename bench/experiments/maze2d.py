@@ -158,8 +158,7 @@ def _curve_point(metrics: dict) -> dict:
 def run(cfg: dict, record_path: str | Path, quiet: bool = False) -> dict:
     """Train (or, for a method that trains nothing, build) and evaluate one configuration; write and return its
     record (bench/core/run.py: a failure inside is a returned failed record)."""
-    torch.set_num_threads(int(cfg["threads"]))
-    return execute(cfg, record_path, lambda r: _body(r, quiet), loop.device_description(cfg["device"]))
+    return execute(cfg, record_path, _body, loop.device_description(cfg["device"]), quiet)
 
 
 def _body(run: Run, quiet: bool) -> None:

@@ -227,8 +227,7 @@ def evaluate(cfg: dict, heuristic, graph: p2v.Graph, layout, progress_label: str
 def run(cfg: dict, record_path, quiet: bool = True) -> dict:
     """Local metric + graph (cached), the method, the episodes; the record written atomically and returned
     (bench/core/run.py: a failure inside is a returned failed record)."""
-    torch.set_num_threads(int(cfg["threads"]))
-    return execute(cfg, record_path, lambda r: _body(r, quiet), "cpu")
+    return execute(cfg, record_path, _body, "cpu", quiet)
 
 
 def _body(run: Run, quiet: bool) -> None:

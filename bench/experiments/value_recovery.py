@@ -144,8 +144,7 @@ def agent_and_batches(cfg: dict, flat, mdp: DiscreteMountainCar, generator: torc
 def run(cfg: dict, record_path, quiet: bool = True) -> dict:
     """Train, measure, write the record (atomically) and return it (bench/core/run.py: a failure inside is a
     returned failed record)."""
-    torch.set_num_threads(int(cfg["threads"]))
-    return execute(cfg, record_path, lambda r: _body(r, quiet), loop.device_description(cfg["device"]))
+    return execute(cfg, record_path, _body, loop.device_description(cfg["device"]), quiet)
 
 
 def _body(run: Run, quiet: bool) -> None:

@@ -206,13 +206,12 @@ def pretrain(cfg, quiet: bool = True) -> tuple[nn.Module, dict, list]:
         common = {"num_negatives": int(r["num_negatives"]), "l1_weight": float(r["l1_weight"]),
                   "l2_weight": float(r["l2_weight"]), "crop_scale": r["crop_scale"], "generator": generator}
         if r["kind"] == "vip":
-            loss = vip_mod.VIPLoss(encoder, gamma=float(r["gamma"]), center_crop=float(r.get("center_crop", 1.0)),
-                                   **common)
+            loss = vip_mod.VIPLoss(encoder, gamma=float(r["gamma"]), center_crop=float(r["center_crop"]), **common)
             sample = vip_mod.sample_vip_batch
-        else:  # keys absent from a profile keep its earlier behaviour (and its records' config hash)
+        else:
             loss = r3m_mod.R3MLoss(encoder, **common)
-            sample = functools.partial(r3m_mod.sample_r3m_batch, frame_law=r.get("frame_law", "distinct"),
-                                       penalty_frames=int(r.get("penalty_frames", 3)))
+            sample = functools.partial(r3m_mod.sample_r3m_batch, frame_law=r["frame_law"],
+                                       penalty_frames=int(r["penalty_frames"]))
         agent = Agent(loss_module=loss, optimizers=[torch.optim.Adam(encoder.parameters(), lr=float(r["lr"]))])
         steps, B = int(r["steps"]), int(r["batch_size"])
         checkpoint = loop.Checkpoint(path.with_name(f".{path.stem}.checkpoint.pt"), max(steps // 10, 1), key,
@@ -334,8 +333,7 @@ def evaluate(net: nn.Module, task: str, rollouts: int, n_envs: int = 10) -> list
 def run(cfg: dict, record_path, quiet: bool = True) -> dict:
     """Pre-train (or load) the representation, fit the policy, evaluate; the record written atomically and returned
     (bench/core/run.py: a failure inside is a returned failed record)."""
-    torch.set_num_threads(int(cfg["threads"]))
-    return execute(cfg, record_path, lambda r: _body(r, quiet), "cpu")
+    return execute(cfg, record_path, _body, "cpu", quiet)
 
 
 def _body(run: Run, quiet: bool) -> None:
@@ -348,7 +346,7 @@ def _body(run: Run, quiet: bool) -> None:
     if cfg["repr"]["kind"] != "none":
         with run.phase("repr"):
             encoder, repr_info, repr_curve = pretrain(cfg, quiet)
-            if float(cfg["repr"].get("center_crop", 1.0)) < 1.0:  # the authors centre-crop what they embed too
+            if float(cfg["repr"]["center_crop"]) < 1.0:  # the authors centre-crop what they embed too
                 encoder = CenterCropped(encoder, float(cfg["repr"]["center_crop"]))
             record["data"].update(repr_info.pop("sources"))
             record["curve"] += repr_curve
