@@ -78,8 +78,10 @@ def test_tidy_csv(populated):
     results, out = populated
     df = pd.read_csv(out["csv"])
     assert out["csv"] == results / f"{SUITE}.csv"
-    # ok records: gcbc+qrl 18 quick x 2 protocols, msg 2 x 1, gcbc smoke 1 x 2; 5 scalar metrics each
-    assert len(df) == (18 * 2 + 2 * 1 + 1 * 2) * 5
+    # ok quick records (the leaderboard's CSV): gcbc+qrl 18 x 2 protocols, msg 2 x 1; 5 scalar metrics each
+    assert len(df) == (18 * 2 + 2 * 1) * 5 and set(df["profile"]) == {"quick"}
+    smoke = pd.read_csv(results / f"{SUITE}-smoke.csv")  # the other profile's own CSV: gcbc smoke 1 x 2
+    assert len(smoke) == 1 * 2 * 5 and set(smoke["profile"]) == {"smoke"}
     assert set(df["metric"]) == {"normalized_d4rl", "normalized_d4rl_se", "normalized_local", "return", "episodes"}
     assert not df.duplicated(["method", "column", "profile", "seed", "protocol", "metric"]).any()
     assert 999.0 not in set(df["value"])                       # the other-schema record is not mixed in
@@ -263,8 +265,12 @@ def test_report_cli_and_errors(populated, tmp_path, capsys):
     c = Console(file=io.StringIO())
     assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(results), "--profile", "smoke"]),
                        console=c) == 0
-    assert (results / f"{SUITE}.md").is_file() and (results / f"{SUITE}.csv").is_file()
-    assert "**profile**: `smoke`" in (results / f"{SUITE}.md").read_text()
+    leaderboard = (results / f"{SUITE}.md").read_text()
+    assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(results), "--profile", "smoke"]),
+                       console=c) == 0
+    assert (results / f"{SUITE}.md").read_text() == leaderboard  # a smoke report never rewrites the leaderboard
+    assert "**profile**: `smoke`" in (results / f"{SUITE}-smoke.md").read_text()
+    assert (results / f"{SUITE}-smoke.csv").is_file()
     assert report.main(parser.parse_args(["--suite", SUITE, "--results-dir", str(tmp_path / "r")]), console=c) == 2
     assert not (tmp_path / "r").exists()  # no records: an error, nothing written
     capsys.readouterr()

@@ -398,6 +398,27 @@ def test_changed_config_supersedes_old_records(tmp_path):
     p = suites.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 0)
     assert len(list(p.parent.glob(p.name + ".superseded-*"))) == 1
     assert runner.main(args2, backend=FAKE, console=quiet()) == 0 and len(calls(tmp_path)) == 2
+    # back to the first config: its finished record is restored from aside, nothing reruns, nothing is lost
+    c = quiet()
+    assert runner.main(args, backend=FAKE, console=c) == 0 and len(calls(tmp_path)) == 2
+    assert "its finished record of this config is back" in console_text(c)
+    assert records_on_disk(tmp_path)["gcbc/umaze/seed0"]["metrics"]["single_goal"]["normalized_d4rl"] == \
+        fake_score("gcbc", "umaze", 0, "single_goal")
+    assert len(list(p.parent.glob(p.name + ".superseded-*"))) == 1  # the offset run's, kept aside in its turn
+
+
+def test_where_the_data_lives_is_not_part_of_a_runs_identity():
+    """Issue 33: ``--set dataset.root=…`` (the default folder itself, or another) must not make committed records
+    stale; the record's hash leaves out where data and caches live."""
+    from bench.core.records import config_hash
+    from bench.experiments import maze2d, vip
+
+    plain = maze2d.resolve("gcbc", "umaze", "quick", 0)
+    for root in ("datasets", "/elsewhere/datasets"):
+        assert config_hash(maze2d.resolve("gcbc", "umaze", "quick", 0, [f"dataset.root={root}"])) == config_hash(plain)
+    assert config_hash(maze2d.resolve("gcbc", "umaze", "quick", 0, ["dataset.seed=1"])) != config_hash(plain)
+    v = vip.resolve("vip_rwr", "reach", "quick")
+    assert config_hash(vip.resolve("vip_rwr", "reach", "quick", 0, ["data.root=/x", "cache.dir=/y"])) == config_hash(v)
 
 
 @dataclasses.dataclass(eq=False)

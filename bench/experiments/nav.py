@@ -32,7 +32,6 @@ import copy
 import hashlib
 import json
 import time
-from pathlib import Path
 from typing import Iterable
 
 import numpy as np

@@ -8,13 +8,14 @@ deviation rows and the setting's differences come from the records only (the run
 ``bench.core.deviations`` rows).
 
 Outputs:
-- ``<results>/<suite>.csv``: tidy, one row per run x protocol x scalar metric (all profiles);
+- ``<results>/<suite>.csv``: tidy, one row per run x protocol x scalar metric;
 - ``<results>/<suite>.md``: the seed's table layout for one profile (rows = methods, columns = setting x maze, cells
   ``mean ± std (n seeds)``, best of ours per column in bold, the seed's published value beside each cell, per-setting
   averages computed as in the seed: the mean over mazes of the per-maze means), IQM and mean with stratified-bootstrap
   95 % CIs (bench/report/stats.py), learning curves and a bar chart (PNG under ``<results>/figures/<suite>/``), a header
   (profile, seeds, hardware, versions, total compute, the commands that regenerate it) and a deviations section.
-  Other profiles found get ``<results>/<suite>-<profile>.md``.
+  The leaderboard is the largest profile on disk (paper > quick > smoke); another profile's report and CSV are
+  ``<results>/<suite>-<profile>.md`` / ``.csv``, so a smoke sweep never rewrites the committed leaderboard.
 
 Every suite names its ``columns`` and their ``column_noun`` (maze, task, layout); suites laid out otherwise use the
 same tables through a few optional keys: ``column_labels`` (column headers), ``group_label`` (a column showing each
@@ -31,46 +32,31 @@ import importlib
 import sys
 from pathlib import Path
 
-from bench.core.records import atomic_write
 from bench.suites import suite as suites
 from bench.report.markdown import markdown
-from bench.report.tables import BOOTSTRAP_REPS, PROFILE_ORDER, load_records, load_seed_table, tidy
+from bench.report.tables import BOOTSTRAP_REPS, load_records, load_seed_table, write_reports
 
 def generate(suite_name: str, results_dir: str | Path = "results", profile: str | None = None, console=None,
              reps: int = BOOTSTRAP_REPS) -> dict:
-    """Write ``<results>/<suite>.csv`` and the Markdown report(s); returns their paths."""
+    """Write the suite's Markdown and tidy CSV report(s) (``bench.report.tables.write_reports``: the largest profile
+    on disk is ``<suite>.md``, another profile's is ``<suite>-<profile>.md``); returns their paths."""
     suite = suites.load_suite(suite_name)
     if suite.get("report"):  # a suite laid out otherwise than method × column × setting (value_recovery)
         if profile is not None:
             suites.check_profile(suite, profile)
         return importlib.import_module(suite["report"]).generate(suite, results_dir, profile)
+    if profile is not None:
+        suites.check_profile(suite, profile)
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     records, problems = load_records(results_dir, suite["name"])
     seed = load_seed_table(suite)
-    df = tidy(records, suite)
-    csv_path = results_dir / f"{suite['name']}.csv"
-    atomic_write(csv_path, lambda handle: df.to_csv(handle, index=False))  # a killed report: old or new, whole
-    found = sorted({r.get("profile") for r in records if r.get("profile")},
-                   key=lambda p: PROFILE_ORDER.index(p) if p in PROFILE_ORDER else 99)
-    if profile is not None:
-        suites.check_profile(suite, profile)
-        main_profile = profile
-    else:
-        main_profile = found[0] if found else suite["profiles"][0]
-    others = [p for p in found if p != main_profile]
-    paths = {}
-    for p in [main_profile] + others:
-        recs = [r for r in records if r.get("profile") == p]
-        md = markdown(suite, p, recs, problems, seed, results_dir, [o for o in found if o != p], reps=reps)
-        path = results_dir / (f"{suite['name']}.md" if p == main_profile else f"{suite['name']}-{p}.md")
-        atomic_write(path, lambda handle, text=md: handle.write(text))
-        paths[p] = path
+    out = write_reports(suite, results_dir, records, profile, lambda p, recs, others: markdown(
+        suite, p, recs, problems, seed, results_dir, others, reps=reps))
     if console is not None and (problems["corrupt"] or problems["schema"]):
         console.print(f"[yellow]{len(problems['corrupt'])} unreadable and {len(problems['schema'])} other-schema "
                       f"record(s) not used (listed in the report)")
-    return {"csv": csv_path, "markdown": paths[main_profile], "markdowns": paths, "profile": main_profile,
-            "records": len(records)}
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -2,6 +2,8 @@
 (mean ± std over seeds, the seed's value beside), per-setting averages and IQM rows. Reads records only."""
 from __future__ import annotations
 
+from typing import Callable
+
 import importlib
 import importlib.util
 import math
@@ -13,6 +15,7 @@ import pandas as pd
 
 from algos import registry
 from bench.core.config import PROFILE_NAMES
+from bench.core.records import atomic_write
 from bench.suites import suite as suites
 from bench.report import stats
 
@@ -106,6 +109,32 @@ def module_exists(method: str) -> bool:
         return importlib.util.find_spec(registry.METHODS[method].module) is not None
     except (ImportError, ValueError):
         return False
+
+
+# ------------------------------------------------------------------------------------------------------ files
+def write_reports(suite: dict, results_dir: Path, records: list[dict], profile: str | None,
+                  render: Callable[[str, list[dict], list[str]], str]) -> dict:
+    """The report files of ``suite``, one Markdown and one tidy CSV per profile: ``<suite>.md`` / ``.csv`` is the
+    leaderboard, the largest profile on disk (paper > quick > smoke); every other profile's are
+    ``<suite>-<profile>.md`` / ``.csv``, so a smoke sweep beside committed quick records never rewrites them.
+    ``profile`` given (a sweep's): only that profile's files are written; else every profile's.
+    ``render(profile, its records, the other profiles found)`` is the Markdown. Returns the paths."""
+    found = sorted({r.get("profile") for r in records if r.get("profile")},
+                   key=lambda p: PROFILE_ORDER.index(p) if p in PROFILE_ORDER else 99)
+    leader = found[0] if found else (profile or suite["profiles"][0])
+    shown = [profile] if profile is not None else (found or [leader])
+    paths: dict = {"markdowns": {}, "csvs": {}}
+    for p in shown:
+        stem = suite["name"] if p == leader else f"{suite['name']}-{p}"
+        recs = [r for r in records if r.get("profile") == p]
+        text = render(p, recs, [o for o in found if o != p])
+        df = tidy(recs, suite)
+        atomic_write(results_dir / f"{stem}.csv", lambda handle, df=df: df.to_csv(handle, index=False))
+        atomic_write(results_dir / f"{stem}.md", lambda handle, text=text: handle.write(text))  # whole or old
+        paths["markdowns"][p], paths["csvs"][p] = results_dir / f"{stem}.md", results_dir / f"{stem}.csv"
+    main = shown[0] if profile is not None else leader
+    return {"csv": paths["csvs"][main], "markdown": paths["markdowns"][main], "markdowns": paths["markdowns"],
+            "profile": main, "leader": leader, "records": len(records)}
 
 
 # ------------------------------------------------------------------------------------------------------ tidy CSV

@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.core.records import atomic_write
 from bench.report.markdown import closing_lines, header_lines
 from bench.report.plots import _plt, save_png, seed_band
-from bench.report.tables import PROFILE_ORDER, cell_stats, load_records, tidy
+from bench.report.tables import cell_stats, load_records, write_reports
 
 PROTOCOL = "value_recovery"
 # (metric, column header, digits, higher is better)
@@ -243,22 +242,9 @@ def markdown(suite: dict, profile: str, records: list[dict], problems: dict, res
 
 
 def generate(suite: dict, results_dir: str | Path = "results", profile: str | None = None) -> dict:
-    """Write ``<results>/value_recovery.csv`` and the Markdown report(s) (``-<profile>.md`` for the others)."""
+    """Write the Markdown and tidy CSV report(s) (``bench.report.tables.write_reports``)."""
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     records, problems = load_records(results_dir, suite["name"])
-    csv_path = results_dir / f"{suite['name']}.csv"
-    df = tidy(records, suite)
-    atomic_write(csv_path, lambda handle: df.to_csv(handle, index=False))
-    found = sorted({r.get("profile") for r in records if r.get("profile")},
-                   key=lambda p: PROFILE_ORDER.index(p) if p in PROFILE_ORDER else 99)
-    main_profile = profile or (found[0] if found else suite["profiles"][0])
-    paths = {}
-    for p in [main_profile] + [o for o in found if o != main_profile]:
-        text = markdown(suite, p, [r for r in records if r.get("profile") == p], problems, results_dir,
-                        [o for o in found if o != p])
-        path = results_dir / (f"{suite['name']}.md" if p == main_profile else f"{suite['name']}-{p}.md")
-        atomic_write(path, lambda handle, text=text: handle.write(text))
-        paths[p] = path
-    return {"csv": csv_path, "markdown": paths[main_profile], "markdowns": paths, "profile": main_profile,
-            "records": len(records)}
+    return write_reports(suite, results_dir, records, profile, lambda p, recs, others: markdown(
+        suite, p, recs, problems, results_dir, others))

@@ -42,11 +42,11 @@ from bench.core import deviations as deviations_data
 from bench.core import progress as run_progress
 from bench.core.records import (RUN_DISK_BYTES, RecordNotWritten, canonical, check_writable, code_version,
                                 config_hash, read_record, write_json_atomic, write_record)
-from bench.core.run import cause_of, failure, interrupted, record_start
+from bench.core.run import failure, interrupted, record_start
 from bench.suites import executors as ex
 from bench.suites.suite import (CLI, UsageError, available_suites, check_profile, classify_record, current_schema,
                                 failed_verdict, load_suite, method_protocols, parse_seeds,
-                                record_hash, record_path, select_columns, select_methods, supersede,
+                                record_hash, record_path, restore_superseded, select_columns, select_methods, supersede,
                                 kept_weights_problem)
 from bench.suites.ui import SweepUI
 
@@ -559,6 +559,11 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     for spec in plan.specs:
         state, rec = classify_record(spec.record_path, spec.config_hash, schema)
         path = Path(spec.record_path)
+        if state in ("missing", "stale") and not fresh:  # this config finished before and was moved aside: back
+            restored = restore_superseded(path, spec.config_hash)
+            if restored is not None:
+                console.print(f"{spec.key}: its finished record of this config is back from {restored.name}")
+                state, rec = classify_record(spec.record_path, spec.config_hash, schema)
         if fresh and state in ("ok", "failed"):  # regenerate: the old record is kept aside, never deleted
             console.print(f"{spec.key}: fresh run; the finished record moved to {supersede(path, rec).name}")
             todo.append(spec)

@@ -219,6 +219,20 @@ def kept_weights_problem(path: str | os.PathLike, rec: dict) -> str | None:
     return None
 
 
+def restore_superseded(path: Path, cfg_hash: str) -> Path | None:
+    """Put back at ``path`` a finished record of config ``cfg_hash`` that an earlier sweep moved aside
+    (``*.superseded-<hash>``: e.g. a sweep with other ``--set`` values ran in between), moving the record there aside
+    in its turn; returns where it came from, or None when no such record was kept."""
+    for candidate in sorted(path.parent.glob(f"{path.name}.superseded-{cfg_hash[:10]}*")):
+        rec = read_record(candidate)
+        if rec and rec.get("status") == "ok" and rec.get("schema") == SCHEMA_VERSION and record_hash(rec) == cfg_hash:
+            if path.exists():
+                supersede(path, read_record(path))
+            os.replace(candidate, path)
+            return candidate
+    return None
+
+
 def supersede(path: Path, rec: dict | None) -> Path:
     """Move a record that is about to be replaced aside (kept, but no longer a ``*.json`` the report reads)."""
     tag = (record_hash(rec) or "nohash")[:10] if rec else "unknown"

@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDict
 
 from bench.core import artifacts
-from bench.core.artifacts import dataset_root, manifest_path  # noqa: F401  (manifest_path: for callers)
+from bench.core.artifacts import manifest_path  # noqa: F401  (for callers)
 from bench.core.config import check_profile  # noqa: F401  (for callers)
 from bench.core.artifacts import ArtifactError
 from bench.tasks.mountaincar.envs import make_env
