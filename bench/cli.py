@@ -104,7 +104,7 @@ def _cmd_train(args) -> int:
     if out.is_dir() or out.suffix != ".json":
         raise ValueError(f"--out {out}: a record is a .json file, not {'a folder' if out.is_dir() else out.name}")
     try:  # a full disk or an unwritable destination fails here, before the data is built or a step is trained
-        check_writable(out.parent, RUN_DISK_BYTES, what="--out folder")
+        check_writable(out.parent, RUN_DISK_BYTES.get(args.profile, max(RUN_DISK_BYTES.values())), what="--out folder")
     except OSError as error:
         raise ValueError(str(error)) from None
     backend.prepare([types.SimpleNamespace(cfg=cfg, column=column)], Console(stderr=True, quiet=args.quiet))
@@ -235,7 +235,12 @@ def sweep_then_report(args, backend=None, console=None, on_result=None) -> int:
     console = console or Console(stderr=True)
     code = runner.main(args, backend=backend, console=console, on_result=on_result)
     if code in (0, 1) and not args.no_report:
-        out = report.generate(args.suite, args.results_dir, profile=args.profile, console=console)
+        try:
+            out = report.generate(args.suite, args.results_dir, profile=args.profile, console=console)
+        except OSError as error:  # a full or read-only disk: the records are safe; the report is regenerated later
+            console.print(f"[red]error: the report could not be written ({error.strerror or error}); every record is "
+                          f"on disk: python -m bench report --suite {args.suite} writes it once there is room")
+            return 1
         console.print(f"report: {out['markdown']}  (tidy CSV: {out['csv']})")
     return code
 

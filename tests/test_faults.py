@@ -351,3 +351,97 @@ def test_train_killed_after_a_random_checkpoint_resumes_to_the_same_record(umaze
     with pytest.raises(ArtifactError, match="does not match"):
         maze2d.load_agent(out)
     assert json.loads(out.read_text())["status"] == "ok"
+
+
+def _interrupt_turned_into_an_error():
+    """What torchrl's BCLoss does with a Ctrl-C inside its forward: raises its own error while handling it."""
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        raise RuntimeError("Converting a tensordict to boolean value is not permitted")
+
+
+def fake_job_interrupted_inside_a_loss(cfg: dict, record_path: str) -> dict:
+    _interrupt_turned_into_an_error()
+
+
+def test_an_interrupt_inside_a_loss_forward_is_an_interrupt_not_a_failed_record(umaze_name, datasets_root, tmp_path,
+                                                                                tally, monkeypatch):
+    """Issue 33's Ctrl-C: an error whose context is a KeyboardInterrupt stops the run like one, in the run skeleton
+    and in the runner's job; no failed record is written (a plain rerun runs it), none replaces a finished one."""
+    from algos import registry
+    from bench.experiments import maze2d
+
+    module = registry.get("gcbc").load()
+    original = module.make_agent
+
+    def interrupted_agent(*args, **kwargs):
+        agent = original(*args, **kwargs)
+        agent.loss_module.forward = lambda batch: _interrupt_turned_into_an_error()
+        return agent
+
+    monkeypatch.setattr(module, "make_agent", interrupted_agent)
+    cfg = maze2d.resolve("gcbc", "umaze", "smoke", 0, ["train.steps=5", "eval.episodes=1"])
+    with pytest.raises(KeyboardInterrupt):
+        maze2d.run(cfg, tmp_path / "run.json", quiet=True)
+    tally.fault("interrupt inside a loss forward (train)")
+    assert not list(tmp_path.glob("run*.json"))
+    spec = runner.RunSpec(suite=SUITE, display="GCBC", method="gcbc", column="umaze", profile="smoke", seed=0,
+                          protocols=["single_goal"], overrides=[], cfg={"threads": 1}, config_hash="h",
+                          record_path=str(tmp_path / "job.json"), job=fake_job_interrupted_inside_a_loss)
+    with pytest.raises(KeyboardInterrupt):
+        runner.execute(spec)
+    tally.fault("interrupt inside a loss forward (sweep job)")
+    assert not (tmp_path / "job.json").exists()
+    # a record a past interrupt turned into a failure (schema 2) is rerun by a plain sweep after the migration
+    from bench.core.migrate import migrate_record
+
+    old = {"schema": 2, "status": "failed", "algo": "gcbc", "maze": "umaze", "config": {"algo": "gcbc", "maze": "umaze",
+           "dataset": {"root": None}}, "failure": {"reason": "RuntimeError: Converting a tensordict to boolean value "
+           "is not permitted", "traceback": "KeyboardInterrupt\n\nDuring handling of the above exception ..."}}
+    rerun, why = suites.failed_verdict(migrate_record(old), "code")
+    assert rerun and "its process was lost" in why
+
+
+def test_a_full_disk_at_the_report_write_is_one_line_and_the_records_stay(tmp_path, tally, monkeypatch, capsys):
+    from bench import cli
+    from bench.report import tables
+
+    args = sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1", "--executor", "serial")
+    args.no_report = False
+    original = tables.atomic_write
+
+    def full_disk(path, write, binary=False):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tables, "atomic_write", full_disk)
+    c = quiet()
+    assert cli.sweep_then_report(args, backend=FAKE, console=c) == 1
+    tally.fault("disk full at report write")
+    text = console_text(c)
+    assert "the report could not be written (No space left on device)" in text and "Traceback" not in text
+    assert records.read_record(suites.record_path(tmp_path / "results", SUITE, "gcbc", "umaze", "smoke", 0))
+    monkeypatch.setattr(tables, "atomic_write", original)
+    assert cli.main(["report", "--suite", SUITE, "--results-dir", str(tmp_path / "results")]) == 0
+
+
+def test_rescued_records_of_two_runs_never_share_a_name(tmp_path, monkeypatch):
+    rescue = tmp_path / "rescue"
+    monkeypatch.setenv("BENCH_RESCUE_DIR", str(rescue))
+    original = records.write_json_atomic
+
+    def full_disk(path, payload):
+        if rescue not in Path(path).parents:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return original(path, payload)
+
+    monkeypatch.setattr(records, "write_json_atomic", full_disk)
+    kept = []
+    for method in ("gcbc", "qrl"):
+        record = {"schema": records.SCHEMA_VERSION, "status": "ok", "suite": "qrl_maze2d", "method": method,
+                  "column": "umaze", "seed": 0}
+        with pytest.raises(records.RecordNotWritten) as info:
+            records.write_record(tmp_path / "runs" / method / "umaze" / "quick-seed0.json", record)
+        kept.append(info.value.kept)
+    assert [p.name for p in kept] == ["qrl_maze2d-gcbc-umaze-quick-seed0.json", "qrl_maze2d-qrl-umaze-quick-seed0.json"]
+    assert {records.read_record(p)["method"] for p in kept} == {"gcbc", "qrl"}

@@ -200,6 +200,8 @@ def _migrate_2_to_3(record: dict) -> dict:
     if isinstance(failure, dict) and "cause" not in failure:
         reason = str(failure.get("reason") or "")
         failure["cause"] = next((c for prefix, c in _FAILURE_PREFIXES_V3 if reason.startswith(prefix)), "run")
+        if "KeyboardInterrupt" in str(failure.get("traceback") or "") + reason:  # an interrupt a library turned into
+            failure["cause"] = "process"  # its own error: not the run's fault, a plain sweep reruns it
     repr_cfg = (out.get("config") or {}).get("repr")
     if out.get("suite") == "vip_offline_rl" and isinstance(repr_cfg, dict):  # the VIP table's implicit defaults
         out["config"]["repr"] = {**repr_cfg, **{k: v for k, v in _VIP_DEFAULTS_V3[repr_cfg.get("kind")].items()

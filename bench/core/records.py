@@ -22,7 +22,9 @@ SCHEMA_VERSION = 3  # docs/interfaces.md; bump when a record's meaning changes (
 # it depends on lie, their config hashes are in ``needs``, which is hashed; the ``root`` / ``dir`` keys: where data
 # and caches live, verified by checksum wherever they are)
 EXECUTION_KEYS = ("threads", "inputs", "dataset.root", "data.root", "cache.dir")
-RUN_DISK_BYTES = 64 * 2**20  # the room one run may need while it runs: record, kept weights, checkpoint, logs, picture
+# the room one run may need while it runs (record, kept weights, checkpoint, logs, picture), by profile: a smoke run
+# writes kilobytes, a paper run's QRL checkpoint (20M parameters and Adam's moments) about 240 MB
+RUN_DISK_BYTES = {"smoke": 4 * 2**20, "quick": 64 * 2**20, "paper": 512 * 2**20}
 VERSION_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium-robotics", "mujoco", "minari", "numpy")
 
 
@@ -115,7 +117,8 @@ def write_record(path: str | os.PathLike, record: dict, beside_existing: bool = 
               file=sys.stderr)
         kept = None
         for folder in rescue_dirs():
-            target = folder / f"{path.parent.name}-{path.name}"
+            identity = [str(record.get(k)) for k in ("suite", "method", "column") if record.get(k) is not None]
+            target = folder / "-".join([*identity, path.name])  # two runs' rescued records never share a name
             try:
                 write_json_atomic(target, record)
             except OSError:

@@ -77,10 +77,14 @@ def main(args: argparse.Namespace, console=None) -> int:
         if not any(runs.rglob("*.json")) if runs.is_dir() else True:  # before anything is written
             raise suites.UsageError(f"no records of suite {args.suite} under {runs}; run the suite first "
                                     f"(python -m bench sweep --suite {args.suite}) or give --results-dir")
-        out = generate(args.suite, args.results_dir, profile=getattr(args, "profile", None), console=console)
+        out = generate(args.suite, args.results_dir, profile=args.profile, console=console)
     except suites.UsageError as e:
         print(f"error: {e}", file=sys.stderr)  # one line, not wrapped to the terminal
         return 2
+    except OSError as e:  # full or read-only: the files there are the previous whole ones (atomic writes)
+        print(f"error: the report could not be written to {args.results_dir} ({e.strerror or e}); the previous report "
+              f"files are intact", file=sys.stderr)
+        return 1
     console.print(f"{out['records']} records -> {out['markdown']} and {out['csv']}")
     for p, path in out["markdowns"].items():
         if path != out["markdown"]:

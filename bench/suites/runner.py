@@ -617,7 +617,8 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
         console.print(line, highlight=False)
     if todo:
         try:
-            check_writable(runs_folder, len(todo) * RUN_DISK_BYTES, what="--results-dir: folder")
+            check_writable(runs_folder, len(todo) * RUN_DISK_BYTES.get(profile, max(RUN_DISK_BYTES.values())),
+                           what="--results-dir: folder")
         except OSError as error:
             raise UsageError(f"{error} ({len(todo)} runs to run)") from None
         backend.prepare(todo, console)
@@ -637,8 +638,8 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
                                      on_blocked=blocked)
         except KeyboardInterrupt:
             res.interrupted = True
-            done = sum(1 for s in todo if classify_record(s.record_path, s.config_hash, schema)[0] in ("ok", "failed"))
-            console.print(f"[red]interrupted: {done} of {len(todo)} runs finished and kept on disk; "
+            done = sum(1 for s in todo if classify_record(s.record_path, s.config_hash, schema)[0] == "ok")
+            console.print(f"[red]interrupted: {done} of {len(todo)} runs finished ok and are kept on disk; "
                           f"run the same command again to resume")
             return res
         res.ran = len(results)
