@@ -189,9 +189,9 @@ def test_vip_loss_applies_the_center_crop_with_and_without_augmentation():
     assert torch.allclose(enc.seen, expected)
     VIPLoss(enc, augment=False)(td)  # default: no centre crop
     assert torch.equal(enc.seen, frames)
-    # paper does the authors' crop; quick / smoke keep their configs (the committed records' hashes)
+    # paper does the authors' crop; quick / smoke say they do none (the committed records ran without it)
     assert PROFILES["paper"]["repr"]["center_crop"] == pytest.approx(224 / 256)
-    assert "center_crop" not in PROFILES["quick"]["repr"] and "center_crop" not in PROFILES["smoke"]["repr"]
+    assert PROFILES["quick"]["repr"]["center_crop"] == PROFILES["smoke"]["repr"]["center_crop"] == 1.0
 
 
 def _chains(n: int, T: int, gen: torch.Generator, size: int = 64, square: int = 10) -> torch.Tensor:
@@ -317,12 +317,13 @@ def test_r3m_penalties_cover_all_five_frames_and_tcn_the_last_three():
     assert three["loss_l2"].item() == pytest.approx(1e-5 * 4 / 3, rel=1e-5)
 
 
-def test_r3m_paper_profile_is_the_authors_and_quick_is_unchanged():
+def test_r3m_paper_profile_is_the_authors_and_quick_is_as_committed():
     paper = r3m_mod.PROFILES["paper"]["repr"]
     assert paper["embed_dim"] == 2048  # ResNet-50's pooled features (models_r3m.py: convnet.fc = Identity)
     assert paper["frame_law"] == "authors" and paper["penalty_frames"] == 5
-    for profile in ("quick", "smoke"):  # their configs (and the committed records' hashes) stay as they were
-        assert not {"frame_law", "penalty_frames"} & set(r3m_mod.PROFILES[profile]["repr"])
+    for profile in ("quick", "smoke"):  # what the committed quick records ran with, stated (no implicit default)
+        repr_cfg = r3m_mod.PROFILES[profile]["repr"]
+        assert (repr_cfg["frame_law"], repr_cfg["penalty_frames"], repr_cfg["center_crop"]) == ("distinct", 3, 1.0)
 
 
 # ------------------------------------------------------------------------------------------------- RWR / BC
