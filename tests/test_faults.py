@@ -74,7 +74,7 @@ def audit(tally: Tally, results: Path, expected: dict[str, dict]) -> None:
 def _sweep_code() -> str:
     return ("import signal, sys; sys.path.insert(0, %r)\n"
             "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
-            "import argparse\nfrom bench.suites import runner\nfrom tests.test_runner import FAKE\n"
+            "import argparse\nfrom bench.suites import runner\nfrom tests.fakes import FAKE\n"
             "p = runner.add_arguments(argparse.ArgumentParser())\n"
             "sys.exit(runner.main(p.parse_args(sys.argv[1:]), backend=FAKE))\n" % str(REPO))
 
@@ -164,7 +164,7 @@ def test_a_full_or_unwritable_destination_fails_before_any_work(tmp_path, tally,
     assert runner.main(args, backend=FAKE, console=c) == 2
     tally.fault("disk nearly full")
     text = " ".join(console_text(c).split())
-    assert "has 1 MiB free; this needs about 128 MiB" in text and calls(tmp_path) == []
+    assert "has 1 MiB free; this needs about 8 MiB" in text and calls(tmp_path) == []  # 2 smoke runs x 4 MiB
     monkeypatch.undo()
     # a results folder that is a file
     bad = tmp_path / "not-a-folder"
