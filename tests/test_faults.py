@@ -37,6 +37,8 @@ RNG = random.Random(FAULT_SEED)
 class Tally:
     def __init__(self):
         self.faults = self.lost = self.corrupted = 0
+        self.interrupt_failures = 0  # failed records an interrupt left (an interrupt must leave none)
+        self.planted_ran = 0  # planted files whose code ran
         self.kinds: dict[str, int] = {}
 
     def fault(self, kind: str, n: int = 1) -> None:
@@ -50,8 +52,9 @@ def tally():
     yield t
     kinds = ", ".join(f"{kind} {n}" for kind, n in t.kinds.items())
     print(f"\nfault injection (GCRL_FAULT_SEED={FAULT_SEED}): {t.faults} faults injected ({kinds}), {t.lost} runs "
-          f"lost, {t.corrupted} records corrupted")
-    assert t.lost == 0 and t.corrupted == 0
+          f"lost, {t.corrupted} records corrupted, {t.interrupt_failures} failed-by-interrupt records, "
+          f"{t.planted_ran} planted files whose code ran")
+    assert t.lost == 0 and t.corrupted == 0 and t.interrupt_failures == 0 and t.planted_ran == 0
 
 
 def audit(tally: Tally, results: Path, expected: dict[str, dict]) -> None:
@@ -385,6 +388,7 @@ def test_an_interrupt_inside_a_loss_forward_is_an_interrupt_not_a_failed_record(
     with pytest.raises(KeyboardInterrupt):
         maze2d.run(cfg, tmp_path / "run.json", quiet=True)
     tally.fault("interrupt inside a loss forward (train)")
+    tally.interrupt_failures += len(list(tmp_path.glob("run*.json")))
     assert not list(tmp_path.glob("run*.json"))
     spec = runner.RunSpec(suite=SUITE, display="GCBC", method="gcbc", column="umaze", profile="smoke", seed=0,
                           protocols=["single_goal"], overrides=[], cfg={"threads": 1}, config_hash="h",
@@ -392,6 +396,7 @@ def test_an_interrupt_inside_a_loss_forward_is_an_interrupt_not_a_failed_record(
     with pytest.raises(KeyboardInterrupt):
         runner.execute(spec)
     tally.fault("interrupt inside a loss forward (sweep job)")
+    tally.interrupt_failures += (tmp_path / "job.json").exists()
     assert not (tmp_path / "job.json").exists()
     # a record a past interrupt turned into a failure (schema 2) is rerun by a plain sweep after the migration
     from bench.core.migrate import migrate_record
@@ -445,3 +450,50 @@ def test_rescued_records_of_two_runs_never_share_a_name(tmp_path, monkeypatch):
         kept.append(info.value.kept)
     assert [p.name for p in kept] == ["qrl_maze2d-gcbc-umaze-quick-seed0.json", "qrl_maze2d-qrl-umaze-quick-seed0.json"]
     assert {records.read_record(p)["method"] for p in kept} == {"gcbc", "qrl"}
+
+
+@pytest.mark.parametrize("command", ["eval", "rollouts"])
+def test_a_crafted_record_naming_a_planted_pickle_runs_no_code(tmp_path, tally, capsys, command):
+    """Issue 33's trust boundary through the commands: a record whose ``weights.sha256`` is a planted pickle's own
+    checksum is refused in one line by ``bench eval`` / ``bench rollouts``, and the pickle's code never runs."""
+    import torch
+
+    from bench.cli import main
+    from bench.core.artifacts import sha256_file
+    from tests.test_artifacts import _Planted
+
+    committed = REPO / "results" / "runs" / "qrl_maze2d" / "gcbc" / "umaze" / "quick-seed0.json"
+    record = json.loads(committed.read_text())
+    target = tmp_path / "pwned"
+    weights = tmp_path / "quick-seed0.weights.pt"
+    torch.save({"loss_module": {}, "dims": [4, 4, 2], "payload": _Planted(target)}, weights)
+    record["weights"] = {"file": weights.name, "sha256": sha256_file(weights), "dims": [4, 4, 2]}
+    crafted = tmp_path / "quick-seed0.json"
+    crafted.write_text(json.dumps(record))
+    assert main([command, "--record", str(crafted)]) == 2
+    tally.fault(f"planted pickle behind a crafted record ({command})")
+    tally.planted_ran += target.exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "refused without running it" in err[0], err
+    assert not target.exists()
+
+
+def test_a_smoke_sweep_beside_finished_quick_records_leaves_the_leaderboard_alone(tmp_path, tally):
+    from bench import cli
+
+    def sweep(profile):
+        parser = runner.add_arguments(argparse.ArgumentParser())
+        args = parser.parse_args(["--suite", SUITE, "--profile", profile, "--results-dir", str(tmp_path / "results"),
+                                  "--no-progress", "--methods", "gcbc", "--columns", "umaze", "--seeds", "1",
+                                  "--executor", "serial", "--set", f"fake.marker_dir={tmp_path}"])
+        assert cli.sweep_then_report(args, backend=FAKE, console=quiet()) == 0
+
+    sweep("quick")
+    leaderboard = {name: (tmp_path / "results" / name).read_bytes() for name in (f"{SUITE}.md", f"{SUITE}.csv")}
+    sweep("smoke")
+    tally.fault("smoke sweep beside the quick leaderboard")
+    for name, content in leaderboard.items():
+        tally.corrupted += (tmp_path / "results" / name).read_bytes() != content
+        assert (tmp_path / "results" / name).read_bytes() == content, name
+    smoke = (tmp_path / "results" / f"{SUITE}-smoke.md").read_text()
+    assert "**profile**: `smoke`" in smoke and (tmp_path / "results" / f"{SUITE}-smoke.csv").is_file()

@@ -157,3 +157,34 @@ def test_one_line_per_finished_run_on_a_log_file_and_no_live_frames():
         assert len(re.findall(rf"^\[{i}/3\] {re.escape(key)} ok single_goal", text, flags=re.M)) == 1
     assert len(re.findall(r"^\[\d/3\] ", text, flags=re.M)) == 3
     assert text.count("ETA") == 1  # the final picture only, not a frame per refresh
+
+
+def test_the_runner_names_each_runs_progress_file_and_removes_it_after(tmp_path):
+    """``bench.suites.runner.execute`` points ``BENCH_PROGRESS_FILE`` beside the run's record while its job runs (the
+    in-flight table reads it there) and removes the file and the variable afterwards."""
+    import json
+    import os
+
+    from bench.core import progress as run_progress
+    from bench.core import records
+    from bench.suites import runner
+
+    seen = {}
+
+    def job(cfg, record_path):
+        seen["env"] = os.environ.get(run_progress.ENV)
+        run_progress.report(3, 3, "train")
+        seen["file"] = run_progress.read(run_progress.path_for(record_path))
+        record = {"schema": records.SCHEMA_VERSION, "status": "ok", "suite": "qrl_maze2d", "method": "gcbc",
+                  "column": "umaze", "profile": "smoke", "seed": 0, "config": cfg, "metrics": {}, "curve": []}
+        records.write_record(record_path, record)
+        return record
+
+    path = tmp_path / "runs" / "smoke-seed0.json"
+    spec = runner.RunSpec(suite="qrl_maze2d", display="GCBC", method="gcbc", column="umaze", profile="smoke", seed=0,
+                          protocols=["single_goal"], overrides=[], cfg={"threads": 1}, config_hash="h",
+                          record_path=str(path), job=job)
+    assert runner.execute(spec)["status"] == "ok"
+    assert seen["env"] == run_progress.path_for(path) and seen["file"]["step"] == seen["file"]["total"] == 3
+    assert run_progress.ENV not in os.environ and not os.path.exists(run_progress.path_for(path))
+    assert json.loads(path.read_text())["runner"]["config_hash"] == "h"
