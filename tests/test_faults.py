@@ -497,3 +497,33 @@ def test_a_smoke_sweep_beside_finished_quick_records_leaves_the_leaderboard_alon
         assert (tmp_path / "results" / name).read_bytes() == content, name
     smoke = (tmp_path / "results" / f"{SUITE}-smoke.md").read_text()
     assert "**profile**: `smoke`" in smoke and (tmp_path / "results" / f"{SUITE}-smoke.csv").is_file()
+
+
+def test_a_full_disk_at_the_weights_write_costs_no_finished_run(umaze_name, datasets_root, tmp_path, tally,
+                                                                monkeypatch):
+    """ENOSPC when a finished run's weights are written: they go to the rescue folder, the record says where, and
+    ``bench eval`` reproduces the run from them; nothing is rerun and nothing is lost."""
+    from bench.core import artifacts
+    from bench.experiments import maze2d
+
+    rescue = tmp_path / "rescue"
+    monkeypatch.setenv("BENCH_RESCUE_DIR", str(rescue))
+    original = artifacts.save_torch
+
+    def full_disk(path, payload):
+        if rescue not in Path(path).parents and str(path).endswith(".weights.pt"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return original(path, payload)
+
+    monkeypatch.setattr(artifacts, "save_torch", full_disk)
+    cfg = maze2d.resolve("gcbc", "umaze", "smoke", 0, ["train.steps=5", "eval.episodes=2"])
+    record = maze2d.run(cfg, tmp_path / "runs" / "smoke-seed0.json", quiet=True)
+    tally.fault("disk full at the weights write")
+    tally.lost += record["status"] != "ok"
+    assert record["status"] == "ok", record["failure"]
+    kept = Path(record["weights"]["rescued_at"])
+    assert kept.parent == rescue and kept.name == "qrl_maze2d-gcbc-umaze-smoke-seed0.weights.pt"
+    assert not (tmp_path / "runs" / "smoke-seed0.weights.pt").exists()
+    monkeypatch.setattr(artifacts, "save_torch", original)
+    assert maze2d.rescore(tmp_path / "runs" / "smoke-seed0.json") == record["metrics"]  # loaded from the rescue
+    assert suites.kept_weights_problem(tmp_path / "runs" / "smoke-seed0.json", record) is None

@@ -122,6 +122,39 @@ def save_torch(path: str | os.PathLike, payload: Any) -> str:
     return sha256_file(path)
 
 
+def save_kept_weights(path: str | os.PathLike, payload: Any, identity: Iterable[str]) -> dict:
+    """A finished run's weights at ``path``; on a full or read-only disk they go to the first rescue folder that takes
+    them (``bench.core.records.rescue_dirs``, named by ``identity``: suite, method, column) instead of costing the
+    run, with one line saying where and where to move them. Returns the record's ``weights`` entry:
+    ``{"file", "sha256"}`` and, when rescued, ``"rescued_at"`` (where :func:`kept_weights_path` finds them)."""
+    from bench.core.records import DISK_ERRNOS, rescue_dirs
+
+    path = Path(path)
+    try:
+        return {"file": path.name, "sha256": save_torch(path, payload)}
+    except OSError as error:
+        if error.errno not in DISK_ERRNOS:
+            raise
+        for folder in rescue_dirs():
+            target = folder / "-".join([*identity, path.name])
+            try:
+                sha = save_torch(target, payload)
+            except OSError:
+                continue
+            note(f"warning: the weights of {path} could not be written ({error.strerror or error}); kept at {target}: "
+                 f"move them to {path} once there is room")
+            return {"file": path.name, "sha256": sha, "rescued_at": str(target)}
+        raise
+
+
+def kept_weights_path(record_path: str | os.PathLike, kept: dict) -> Path:
+    """Where a record's kept weights are: beside it, or where a full disk made them go (``rescued_at``) until they
+    are moved beside it."""
+    beside = Path(record_path).with_name(kept["file"])
+    rescued = kept.get("rescued_at")
+    return Path(rescued) if rescued and not beside.exists() and Path(rescued).exists() else beside
+
+
 def load_torch(path: str | os.PathLike, sha256: str | None, what: str, rebuild: str) -> Any:
     """The payload at ``path``, loaded only after its checksum matched ``sha256`` (nothing is unpickled before), and
     only as plain data: tensors, numbers, strings, lists, dicts (``weights_only=True``). A checksum proves the file is

@@ -4,6 +4,7 @@ Imports nothing heavy (no torch), so the runner and the reports can use it witho
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -25,6 +26,7 @@ EXECUTION_KEYS = ("threads", "inputs", "dataset.root", "data.root", "cache.dir")
 # the room one run may need while it runs (record, kept weights, checkpoint, logs, picture), by profile: a smoke run
 # writes kilobytes, a paper run's QRL checkpoint (20M parameters and Adam's moments) about 240 MB
 RUN_DISK_BYTES = {"smoke": 4 * 2**20, "quick": 64 * 2**20, "paper": 512 * 2**20}
+DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES)  # a full, read-only or closed folder
 VERSION_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium-robotics", "mujoco", "minari", "numpy")
 
 

@@ -21,14 +21,13 @@ interrupt, not a failure: it is raised again as ``KeyboardInterrupt`` and no rec
 from __future__ import annotations
 
 import contextlib
-import errno
 import time
 import traceback
 from pathlib import Path
 from typing import Callable, Iterator
 
 from bench.core.artifacts import ArtifactError
-from bench.core.records import SCHEMA_VERSION, config_hash, package_versions, write_record
+from bench.core.records import DISK_ERRNOS, SCHEMA_VERSION, config_hash, package_versions, write_record
 
 FAILURE_CAUSES = {
     "inputs": "its data, demo set or a dependency's weights were missing or damaged (ArtifactError)",
@@ -36,7 +35,6 @@ FAILURE_CAUSES = {
     "disk": "its results folder was full or not writable (checked again before it reruns)",
     "run": "the run itself raised (a non-finite loss, a bug): the same config, data and code fail the same way",
 }
-DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES)
 
 
 def cause_of(error: BaseException) -> str:

@@ -310,11 +310,12 @@ def weights_path(record_path: str | Path) -> Path:
 
 def save_weights(agent, cfg: dict, dims: tuple[int, int, int], record_path: str | Path) -> dict:
     """The final weights of every network of the run (policy, critics, dynamics: the loss module's state) as a
-    verified artefact; returns the record's ``"weights"`` entry (file name, sha256)."""
-    path = weights_path(record_path)
+    verified artefact (rescued elsewhere on a full disk: ``artifacts.save_kept_weights``); returns the record's
+    ``"weights"`` entry (file name, sha256, dims)."""
     state = {"loss_module": agent.loss_module.state_dict(), "dims": list(dims), "method": cfg["method"],
              "config_hash": config_hash(cfg)}
-    return {"file": path.name, "sha256": artifacts.save_torch(path, state), "dims": list(dims)}
+    identity = (cfg["suite"], cfg["method"], cfg["column"])
+    return {**artifacts.save_kept_weights(weights_path(record_path), state, identity), "dims": list(dims)}
 
 
 PICTURE_EPISODES = 4  # episodes drawn per protocol
@@ -386,8 +387,8 @@ def load_agent(record_path: str | Path, device: str | torch.device = "cpu", over
     if not kept:
         raise artifacts.ArtifactError(f"run {run_name} kept no weights (its record predates kept weights); "
                                       f"produce them with: {_rerun_command(record, record_path)}")
-    state = artifacts.load_torch(record_path.with_name(kept["file"]), kept["sha256"], f"weights of run {run_name}",
-                                 _rerun_command(record, record_path))
+    state = artifacts.load_torch(artifacts.kept_weights_path(record_path, kept), kept["sha256"],
+                                 f"weights of run {run_name}", _rerun_command(record, record_path))
     if state["config_hash"] != kept.get("saved_under_hash", config_hash(record["config"])):  # bench.core.migrate
         raise artifacts.ArtifactError(f"weights of run {run_name} were trained with another config "
                                       f"({state['config_hash'][:12]}…, record {config_hash(record['config'])[:12]}…); "

@@ -198,10 +198,10 @@ def _body(run: Run, quiet: bool) -> None:
         record["curve"].append({"step": int(train["steps"]), f"eval/{PROTOCOL}/spearman": pairs["spearman"],
                                 f"eval/{PROTOCOL}/greedy_optimal": pairs["greedy_optimal"]})
     with run.phase("weights"):
-        weights = run.sibling(".weights.pt")
         state = {"loss_module": agent.loss_module.state_dict(), "method": cfg["method"],
                  "config_hash": record["config_hash"]}
-        record["weights"] = {"file": weights.name, "sha256": artifacts.save_torch(weights, state)}
+        record["weights"] = artifacts.save_kept_weights(run.sibling(".weights.pt"), state,
+                                                        (cfg["suite"], cfg["method"], cfg["column"]))
     checkpoint.remove()
 
 

@@ -29,7 +29,7 @@ import os
 from pathlib import Path
 from typing import Iterable
 
-from bench.core.artifacts import sha256_file
+from bench.core.artifacts import kept_weights_path, sha256_file
 from bench.core.config import PROFILE_NAMES
 from bench.core.records import SCHEMA_VERSION, config_hash, read_record
 from bench.core.run import FAILURE_CAUSES
@@ -211,7 +211,7 @@ def kept_weights_problem(path: str | os.PathLike, rec: dict) -> str | None:
     kept = rec.get("weights")
     if not isinstance(kept, dict) or not kept.get("file"):
         return "its record predates kept weights"
-    weights = Path(path).with_name(kept["file"])
+    weights = kept_weights_path(path, kept)
     if not weights.is_file():
         return f"its weights file {weights.name} is not here (weights are git-ignored; a fresh clone has none)"
     if sha256_file(weights) != kept.get("sha256"):
