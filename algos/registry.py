@@ -110,6 +110,7 @@ _DIFFUSER_RANGES = MappingProxyType({
     "optim.ema_start": (0, None), "loss.action_weight": (0.0, None), "loss.loss_discount": (0.0, None),
     "planner.sampling_steps": (1, None), "planner.ddim_eta": (0.0, 1.0), "planner.replan_every": (0, None),
     "planner.guide_scale": (0.0, None), "planner.guide_steps": (0, None), "planner.guide_t_stopgrad": (0, None)})
+_MSG_CHOICES = MappingProxyType({"model.eval_action": ("sample", "mode")})  # algos.nets.make_actor's two
 _ENCODERS = ("resnet18", "conv")
 _NAV_HOOKS = ("make_agent", "make_sampler", "make_heuristic", "embed_views")
 _VALUE_HOOKS = ("make_value_agent", "value_readout")
@@ -123,8 +124,9 @@ _ALL = (
     # ---------------------------------------------------------------- Maze2D (the seed's QRL table)
     Method("qrl", _MAZE, "algos.qrl", optional_keys=QRL_OPTIONAL),
     Method("crl", _MAZE, "algos.crl"),
-    Method("msg", _MAZE, "algos.msg", evaluation_keys=("model.eval_action",)),
-    Method("msg_her", _MAZE, "algos.msg", "HER_PROFILES", evaluation_keys=("model.eval_action",)),
+    Method("msg", _MAZE, "algos.msg", evaluation_keys=("model.eval_action",), choices=_MSG_CHOICES),
+    Method("msg_her", _MAZE, "algos.msg", "HER_PROFILES", evaluation_keys=("model.eval_action",),
+           choices=_MSG_CHOICES),
     Method("mppi", _MAZE, "algos.mppi", kind=PLANNER, hooks=("make_planner",), ranges=_MPPI_RANGES),
     Method("mppi_qrl", _MAZE, "algos.mppi", "QRL_PROFILES", kind=PLANNER, needs=("qrl",),
            hooks=("make_planner", "QRLValue"), ranges=_MPPI_RANGES),

@@ -9,8 +9,15 @@ from pathlib import Path
 
 
 def _cmd_build(args) -> int:
-    from bench.core.config import check_profile
+    from bench.core.config import check_folder, check_profile
 
+    if args.seed < 0:
+        raise ValueError(f"--seed {args.seed}: must be ≥ 0")
+    if args.reference_episodes < 1:
+        raise ValueError(f"--reference-episodes {args.reference_episodes}: must be ≥ 1 (episodes of the random and "
+                         f"expert reference returns)")
+    if args.root is not None:
+        check_folder(f"--root {args.root}", args.root)
     if args.task:
         return _build_mountaincar(args)
     if args.layout:
@@ -147,7 +154,9 @@ def _cmd_probe(args) -> int:
 
 def _cmd_list(args) -> int:
     if args.keys:
-        return _list_keys(args.keys, args.column, args.profile)
+        return _list_keys(args.keys, args.column, args.profile or "quick")
+    if args.column is not None or args.profile is not None:
+        raise ValueError("--column and --profile go with --keys METHOD (a method's settable keys)")
     from algos import registry
     from bench.core.config import PROFILE_NAMES
     from bench.suites import suite as suites
@@ -173,6 +182,8 @@ def _list_keys(method: str, column: str | None, profile: str) -> int:
     from bench.suites import runner
     from bench.suites import suite as suites
 
+    if method not in registry.METHODS:
+        raise ValueError(f"--keys: unknown method {method!r}; valid: {', '.join(registry.METHODS)}")
     suite = suites.load_suite(registry.get(method).suite)
     cfg = runner.suite_backend(suite).resolve(method, column or suite["columns"][0], profile, 0, [])
     optional = registry.get(method).optional_keys
@@ -207,8 +218,10 @@ def current_rows(record: dict) -> dict[str, list[dict]]:
 
 def _cmd_migrate(args) -> int:
     from bench.core.migrate import migrate_deviations, migrate_results
+    from bench.core.config import check_existing_folder
     from bench.core.records import SCHEMA_VERSION
 
+    check_existing_folder(f"--results-dir {args.results_dir}", args.results_dir)
     out = migrate_results(args.results_dir)
     for folder, n in sorted(out["migrated"].items()):
         print(f"{folder}: {n} record(s) migrated to schema {SCHEMA_VERSION}")
@@ -246,13 +259,30 @@ def sweep_then_report(args, backend=None, console=None, on_result=None) -> int:
 
 
 def _cmd_perf(args) -> int:
+    from bench.core.records import check_writable
+
+    out = Path(args.out)
+    if out.is_dir() or out.suffix != ".md":
+        raise ValueError(f"--out {out}: the report is a .md file (its numbers go beside it as .json), not "
+                         f"{'a folder' if out.is_dir() else out.name}")
+    try:  # before the first benchmark
+        check_writable(out.parent, what=f"--out {out}: folder")
+    except OSError as error:
+        raise ValueError(str(error)) from None
     from bench.perf import main as perf_main
 
     return perf_main(args)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors on one line (the usage is one ``--help`` away), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="bench", description=__doc__)
+    parser = _Parser(prog="bench", description=__doc__)
     from importlib import metadata
 
     try:
@@ -316,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     listing = sub.add_parser("list", help="list suites, their methods and columns, protocols, profiles (or a method's keys)")
     listing.add_argument("--keys", metavar="METHOD", help="print every settable config key of METHOD with its type")
     listing.add_argument("--column", help="the column of --keys (default: its suite's first)")
-    listing.add_argument("--profile", default="quick", help="the profile of --keys (default quick)")
+    listing.add_argument("--profile", help="the profile of --keys (default quick)")
     listing.set_defaults(func=_cmd_list)
 
     from bench.report import build as report

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
+from pathlib import Path
 from typing import Any, Iterable
 
 PROFILE_NAMES = ("paper", "quick", "smoke")
@@ -104,14 +105,22 @@ def check_type(key: str, text: str, value: Any, reference: Any) -> None:
         ok = isinstance(value, type(reference))
         if ok and isinstance(reference, list) and reference and value:
             element = reference[0]
-            ok = all(type(v) is type(element) or (isinstance(element, float) and isinstance(v, int)
-                                                   and not isinstance(v, bool)) for v in value)
+            bad = [v for v in value if not (type(v) is type(element) or (isinstance(element, float) and isinstance(
+                v, int) and not isinstance(v, bool)))]
+            if bad:
+                raise ConfigError(f"{key}={text}: expected a JSON list of {_plural(element)} like "
+                                  f"{json.dumps(reference)}, got {json.dumps(bad[0])} in it")
     else:
         ok = True
     if not ok:
         hint = " (not valid JSON)" if isinstance(value, str) and not isinstance(reference, str) else ""
         raise ConfigError(f"{key}={text}: expected {_describe(reference)} like {json.dumps(reference)}, got "
                           f"{_describe(value)}{hint}")
+
+
+def _plural(value: Any) -> str:
+    return {"true / false": "true / false values", "an integer": "integers", "a number": "numbers",
+            "a string": "strings", "a JSON list": "JSON lists"}.get(_describe(value), "JSON objects")
 
 
 def get_dotted(cfg: dict, key: str, default: Any = None) -> Any:
@@ -144,12 +153,51 @@ def _leaves(node: Any, path: str = ""):
         yield path, node
 
 
+# Ceilings on any key of this name, whichever table and section: far above every shipped profile (the largest are
+# 2,000,000 steps, a batch of 4,096, 1,000 episodes, 400 epochs) and below a value that would run for years or fill
+# the memory; one ConfigError line naming the key and the ceiling.
+CEILINGS = {"steps": 10_000_000, "batch_size": 1_000_000, "episodes": 100_000, "curve_episodes": 100_000,
+            "epochs": 100_000}
+# Where data and caches live (not part of a run's identity): an existing folder, or a new one inside an existing one.
+FOLDER_KEYS = ("dataset.root", "data.root", "cache.dir")
+
+
+def check_folder(label: str, path: Any) -> None:
+    """``path`` names a folder that exists or can be made as one new folder inside an existing one; nothing is
+    created. ``label`` opens the one ConfigError line (``dataset.root=/x`` or ``--root /x``)."""
+    valid = "valid: an existing folder, or a new folder inside an existing one"
+    if not isinstance(path, str) or not path.strip():
+        raise ConfigError(f"{label}: expected a folder path (a string); {valid}")
+    folder = Path(path)
+    if folder.exists():
+        if not folder.is_dir():
+            raise ConfigError(f"{label}: {folder} is a file, not a folder; {valid}")
+        return
+    parent = folder.absolute().parent
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(f"{label}: {parent} is a file, not a folder; {valid}")
+    if not parent.exists():
+        raise ConfigError(f"{label}: {parent} does not exist; {valid}")
+
+
+def check_existing_folder(label: str, path: Any) -> None:
+    """``path`` is a folder that exists (what a command reads, e.g. ``--results-dir``); else one ConfigError line."""
+    if not Path(path).is_dir():
+        raise ConfigError(f"{label}: {'not a folder' if Path(path).exists() else 'no such folder'}")
+
+
 def check_common(cfg: dict) -> None:
     """What every method's values obey, whichever table: a learning rate (a key named ``lr`` or ``*_lr``) is a
-    positive number, layer widths (a key ending in ``hidden``) a non-empty list of positive integers. One
-    ConfigError line naming the key."""
+    positive number, layer widths (a key ending in ``hidden``) a non-empty list of positive integers, a key named in
+    ``CEILINGS`` at most its ceiling, a ``FOLDER_KEYS`` folder one that exists or can be made (:func:`check_folder`).
+    One ConfigError line naming the key."""
     for key, value in _leaves(cfg):
         last = key.rsplit(".", 1)[-1]
+        if key in FOLDER_KEYS and value is not None:
+            check_folder(f"{key}={value}", value)
+        if last in CEILINGS and isinstance(value, (int, float)) and not isinstance(value, bool) \
+                and value > CEILINGS[last]:
+            raise ConfigError(f"{key}={value}: must be ≤ {CEILINGS[last]} (the ceiling on any {last!r} value)")
         if last == "lr" or last.endswith("_lr"):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ConfigError(f"{key}={json.dumps(value)}: a learning rate must be a positive number")
@@ -167,6 +215,17 @@ def check_names(key: str, value: Any, valid: Iterable[str], noun: str = "name") 
     if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
         raise ConfigError(f"{key}={value if isinstance(value, str) else json.dumps(value)}: expected a JSON list of "
                           f"{noun}s like {example} (quote each {noun}); valid: {', '.join(valid)}")
+    if not value:
+        raise ConfigError(f"{key}=[]: name at least one {noun}; valid: {', '.join(valid)}")
     for name in value:
         if name not in valid:
             raise ConfigError(f"{key}: unknown {noun} {name!r}; valid: {', '.join(valid)}")
+
+
+def check_choices(cfg: dict, choices: dict[str, Iterable]) -> None:
+    """Each ``key: valid values`` of ``choices`` (a registry entry's ``choices``) present in ``cfg`` holds one of
+    them."""
+    for key, valid in choices.items():
+        value = get_dotted(cfg, key)
+        if value is not None and value not in valid:
+            raise ConfigError(f"{key} = {value!r}; valid: {', '.join(map(str, valid))}")

@@ -14,6 +14,7 @@ Differences from the paper's setting (``DIFFERENCES``, the rows the report shows
 from __future__ import annotations
 
 import copy
+import importlib.util
 import shutil
 import sys
 from pathlib import Path
@@ -23,9 +24,9 @@ import torch
 
 from algos import registry
 from bench.core import artifacts, deviations as deviations_data, loop
-from bench.core.config import (ConfigError, apply_override, check_common, check_names, check_profile, check_ranges,
-                               deep_merge)
-from bench.core.records import SCHEMA_VERSION, config_hash, read_record
+from bench.core.config import (CEILINGS, ConfigError, apply_override, check_choices, check_common, check_names,
+                               check_profile, check_ranges, deep_merge)
+from bench.core.records import SCHEMA_VERSION, check_writable, config_hash, read_record
 from bench.core.run import Run, execute
 from bench.tasks.maze2d import critic_probe, datasets, evaluate, pictures
 from bench.tasks.maze2d.datasets import PROFILE_SIZES
@@ -110,12 +111,11 @@ RANGES = {"seed": (0, None), "threads": (1, None), "dataset.size": (1, None), "d
 
 def validate(cfg: dict) -> None:
     """Ranges, protocols, device and logger of a resolved config: one ConfigError line naming the key."""
-    check_ranges(cfg, {**RANGES, **registry.get(cfg["method"], SUITE).ranges})
+    spec = registry.get(cfg["method"], SUITE)
+    check_ranges(cfg, {**RANGES, **spec.ranges})
     check_common(cfg)
-    check_names("eval.protocols", cfg["eval"]["protocols"], evaluate.PROTOCOLS, noun="protocol")
-    for protocol in cfg["eval"]["protocols"]:
-        if protocol == "ogbench_tasks" and not MAZES[cfg["column"]].ogbench_tasks:
-            raise ConfigError(f"eval.protocols: maze {cfg['column']!r} has no ogbench_tasks (only medium and large do)")
+    check_choices(cfg, spec.choices)
+    check_protocols("eval.protocols", cfg["eval"]["protocols"], cfg["column"])
     device = str(cfg["device"])
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device={device}: this torch build sees no CUDA device; valid here: cpu")
@@ -123,6 +123,38 @@ def validate(cfg: dict) -> None:
         raise ConfigError(f"device={device}: valid: cpu, cuda, cuda:<index>")
     if cfg["logger"]["backend"] not in loop.LOGGERS:
         raise ConfigError(f"logger.backend={cfg['logger']['backend']}: valid: {', '.join(loop.LOGGERS)}")
+    if cfg["logger"]["backend"] in LOGGER_PACKAGES and importlib.util.find_spec(cfg["logger"]["backend"]) is None:
+        here = [b for b in loop.LOGGERS if b not in LOGGER_PACKAGES or importlib.util.find_spec(b) is not None]
+        raise ConfigError(f"logger.backend={cfg['logger']['backend']}: the {cfg['logger']['backend']} package is not "
+                          f"installed; valid here: {', '.join(here)}")
+
+
+LOGGER_PACKAGES = ("tensorboard", "wandb")  # logger backends that need a package of their name
+
+
+def check_protocols(label: str, protocols: list, column: str) -> None:
+    """``protocols`` are protocols of maze ``column`` (ogbench_tasks only where the maze has them)."""
+    check_names(label, protocols, evaluate.PROTOCOLS, noun="protocol")
+    for protocol in protocols:
+        if protocol == "ogbench_tasks" and not MAZES[column].ogbench_tasks:
+            raise ConfigError(f"{label}: maze {column!r} has no ogbench_tasks (only medium and large do)")
+
+
+def finished_record(record_path: str | Path, command: str) -> dict:
+    """The record at ``record_path`` when it is a finished Maze2D run's (what ``bench <command>`` reads); else one
+    ConfigError line, before anything is loaded."""
+    record = read_record(record_path)
+    if record is None or record.get("status") != "ok" or not isinstance(record.get("config"), dict):
+        raise ConfigError(f"--record {record_path}: not a finished run's record")
+    if record.get("suite", SUITE) != SUITE:
+        raise ConfigError(f"--record {record_path}: a {record['suite']} record; bench {command} takes Maze2D "
+                          f"({SUITE}) records")
+    return record
+
+
+def check_episodes(label: str, episodes: int | None) -> None:
+    if episodes is not None and not 1 <= episodes <= CEILINGS["episodes"]:
+        raise ConfigError(f"{label} {episodes}: must be in [1, {CEILINGS['episodes']}]")
 
 
 def resolve_goal_specs(cfg: dict, maze: Maze) -> dict[str, dict]:
@@ -342,8 +374,16 @@ def draw_rollouts(record_path: str | Path, out: str | Path | None = None,
                   episodes: int = PICTURE_EPISODES) -> Path:
     """``bench rollouts``: the picture of a finished run's kept policy (default: beside its record)."""
     record_path = Path(record_path)
-    agent, record = load_agent(record_path)
+    finished_record(record_path, "rollouts")
+    check_episodes("--episodes", episodes)
     out = Path(out) if out else record_path.with_name(record_path.stem + ".rollouts.png")
+    if out.is_dir() or out.suffix != ".png":
+        raise ConfigError(f"--out {out}: a picture is a .png file, not {'a folder' if out.is_dir() else out.name}")
+    try:  # before the weights are loaded and the episodes run
+        check_writable(out.parent, what=f"--out {out}: folder")
+    except OSError as error:
+        raise ConfigError(str(error)) from None
+    agent, record = load_agent(record_path)
     return rollouts_picture(agent.policy, record["config"], get_maze(record["config"]["column"]), out, episodes)
 
 
@@ -367,6 +407,7 @@ def evaluation_overrides(record: dict, assignments: Iterable[str]) -> dict:
             raise ValueError(f"--set {key}: not an evaluation-time key of {record['method']} (the kept weights were "
                              f"trained with the record's value); valid: {', '.join(allowed) or 'none for this method'}")
         apply_override(cfg, assignment)
+    check_choices(cfg, registry.get(cfg["method"], SUITE).choices)
     return cfg
 
 
@@ -412,11 +453,14 @@ def rescore(record_path: str | Path, protocols: list[str] | None = None, episode
     """Re-evaluate a finished run's kept policy without retraining (``bench eval``): by default the record's own
     protocols, episode count and evaluation seed, which reproduces its metrics exactly; ``overrides``: evaluation-time
     ``key=value`` settings (e.g. ``model.eval_action=mode`` for MSG)."""
+    cfg = evaluation_overrides(finished_record(record_path, "eval"), overrides)  # every check before any load
+    if protocols:
+        check_protocols("--protocol", list(protocols), cfg["column"])
+    check_episodes("--episodes", episodes)
+    if seed is not None and seed < 0:
+        raise ConfigError(f"--eval-seed {seed}: must be ≥ 0")
     agent, record = load_agent(record_path, device, overrides)
-    cfg = evaluation_overrides(record, overrides)
     torch.set_num_threads(int(cfg["threads"]))
-    for protocol in protocols or []:
-        evaluate.check_protocol(protocol)
     cfg["eval"]["protocols"] = list(protocols or cfg["eval"]["protocols"])
     cfg["eval"]["seed"] = int(cfg["eval"]["seed"] if seed is None else seed)
     name = datasets.dataset_name(cfg["column"], int(cfg["dataset"]["size"]), int(cfg["dataset"]["seed"]))
@@ -433,9 +477,7 @@ def probe_distance(record_paths: Iterable[str | Path]) -> list[dict]:
     every record is checked before the first is probed."""
     record_paths = list(record_paths)
     for path in record_paths:
-        record = read_record(path)
-        if record is None or record.get("status") != "ok":
-            raise ConfigError(f"--record {path}: not a finished run's record")
+        record = finished_record(path, "probe")
         if record.get("method") not in PROBED_METHODS:
             raise ConfigError(f"--record {path}: method {record.get('method')!r} has no learned state-to-goal "
                               f"distance; valid: a record of {', '.join(PROBED_METHODS)}")

@@ -15,6 +15,7 @@ import math
 import subprocess
 from pathlib import Path
 
+from bench.core.config import check_existing_folder
 from bench.core.migrate import migrate_record
 from bench.report.tables import cell_stats, load_records, scores
 from bench.suites import suite as suites
@@ -64,6 +65,9 @@ def compare(suite_name: str, revision: str, methods: list[str] | None = None, re
     the revision's record at the same path, or new), so that a half-finished rerun is not mixed with the records
     it has not replaced yet."""
     suite = suites.load_suite(suite_name)
+    if profile not in suite["profiles"]:
+        raise ValueError(f"--profile: unknown profile {profile!r}; valid: {', '.join(suite['profiles'])}")
+    check_existing_folder(f"--results-dir {results_dir}", results_dir)
     metric = suite.get("metric", "normalized_d4rl")
     known = [m["method"] for m in suite["methods"] if m["method"]]
     wanted = methods or known
