@@ -162,6 +162,164 @@ __doc__ = deviations.docstring(__doc__, DEVIATIONS)
 # ----------------------------------------------------------------------------------------------------------------------
 # 1. The temporal U-Net (diffuser/models/temporal.py, helpers.py)
 # ----------------------------------------------------------------------------------------------------------------------
+#
+# The modules hold the authors' parameters under the authors' structure (so kept weights load). On a CPU their forward
+# passes compute the same function through the kernels below, written for one thread, where the quick U-Net (8–64
+# channels, batch 16) spends its time on per-op costs rather than arithmetic (docs/methods/diffuser.md, "The update's
+# speed"): every convolution is one GEMM over its im2col columns (``[C·k, B·H]``, columns ``(b, h)``), whose output
+# ``[C_out, B·H]`` is laid out as ``[B, C, H]`` for torch's GroupNorm kernel; Mish is evaluated with one exp,
+# ``mish(z) = z·n/(n + 2)``, ``n = e^z (e^z + 2)`` (= ``z·tanh(softplus(z))``); each residual block is one autograd
+# node with a hand-written backward; the blocks' time projections are one GEMM. They equal the module chain's results
+# to float32 rounding (tests/test_diffuser_speed_equivalence.py keeps the chain as its reference). On other devices
+# the modules run as the chain (cuDNN's convolutions).
+
+FUSED_DEVICES = ("cpu",)  # device types whose forward passes run the kernels below (elsewhere: the module chain)
+_TWO, _ONE = torch.tensor(2.0), torch.tensor(1.0)  # 0-dim operands: a Python scalar costs a conversion per op
+
+
+def _columns(x: torch.Tensor, k: int, pad: int, stride: int = 1) -> torch.Tensor:
+    """im2col of ``x [B, C, H]``: ``[C·k, B·H_out]``; row ``c·k + j``, column ``b·H_out + h`` holds
+    ``x_pad[b, c, h·s + j]``."""
+    return nn.functional.pad(x, (pad, pad)).unfold(2, k, stride).permute(1, 3, 0, 2).reshape(x.shape[1] * k, -1)
+
+
+def _bch(y: torch.Tensor, batch: int) -> torch.Tensor:
+    """``[C, B·H] → [B, C, H]`` (contiguous)."""
+    return y.view(y.shape[0], batch, -1).transpose(0, 1).contiguous()
+
+
+def _cbh(g: torch.Tensor) -> torch.Tensor:
+    """``[B, C, H] → [C, B·H]`` (contiguous)."""
+    return g.transpose(0, 1).reshape(g.shape[1], -1)
+
+
+def _conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, stride: int = 1):
+    """``nn.Conv1d(padding=k // 2)``: ``(y [B, C_out, H_out], columns)``."""
+    k = weight.shape[2]
+    cols = _columns(x, k, k // 2, stride)
+    return _bch(torch.addmm(bias.unsqueeze(1), weight.view(weight.shape[0], -1), cols), x.shape[0]), cols
+
+
+def _conv_backward(gy: torch.Tensor, cols: torch.Tensor, weight: torch.Tensor, need_input: bool):
+    """``(g_x, g_weight, g_bias)`` of :func:`_conv` (stride 1) from ``g_y [B, C_out, H_out]``; ``g_x`` is the
+    correlation of ``g_y`` (padded by ``k − 1 − k // 2``) with the flipped, transposed kernel."""
+    gyc = _cbh(gy)
+    gw = torch.mm(gyc, cols.t()).view_as(weight)
+    gx = None
+    if need_input:
+        k = weight.shape[2]
+        flipped = weight.flip(2).transpose(0, 1).reshape(weight.shape[1], -1)
+        gx = _bch(torch.mm(flipped, _columns(gy, k, k - 1 - k // 2)), gy.shape[0])
+    return gx, gw, gyc.sum(1)
+
+
+def _norm_mish(y: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, groups: int, eps: float):
+    """``Mish(GroupNorm(y))`` for ``y [B, C, H]``, and what its backward needs."""
+    b, c, h = y.shape
+    z, mean, rstd = torch.native_group_norm(y, gamma, beta, b, c, h, groups, eps)
+    e = z.clamp_max(20.0).exp_()  # above 20, tanh(softplus(z)) is 1 in float32
+    n = torch.add(e, _TWO).mul_(e)
+    d = torch.add(n, _TWO)
+    t = n.div_(d)  # tanh(softplus(z))
+    return z * t, [y, z, mean, rstd, e, d, t]
+
+
+def _norm_mish_backward(g: torch.Tensor, saved, gamma: torch.Tensor, groups: int):
+    """``(g_y, g_gamma, g_beta)`` of :func:`_norm_mish`; ``mish'(z) = t + z σ(z) (1 − t²) = t + 4 z e (e + 1) / d²``."""
+    y, z, mean, rstd, e, d, t = saved
+    gz = torch.addcdiv(t, torch.add(e, _ONE).mul_(e).mul_(z), d.square(), value=4.0).mul_(g)
+    b, c, h = y.shape
+    return torch.ops.aten.native_group_norm_backward(gz, y, mean, rstd, gamma, b, c, h, groups, [True, True, True])
+
+
+def _first_order_only() -> None:
+    """The hand-written backward passes are not themselves differentiable (``create_graph`` would be wrong)."""
+    if torch.is_grad_enabled():
+        raise RuntimeError("TemporalUnet: no double backward through its fused blocks (on a CPU)")
+
+
+class _ConvNormMish(torch.autograd.Function):
+    """:class:`Conv1dBlock` as one autograd node: ``Mish(GroupNorm(Conv1d(x)))``."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, gamma, beta, groups: int, eps: float):
+        y, cols = _conv(x, weight, bias)
+        out, saved = _norm_mish(y, gamma, beta, groups, eps)
+        ctx.groups = groups
+        ctx.save_for_backward(cols, weight, gamma, *saved)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        _first_order_only()
+        cols, weight, gamma, *saved = ctx.saved_tensors
+        gy, g_gamma, g_beta = _norm_mish_backward(g.contiguous(), saved, gamma, ctx.groups)
+        gx, gw, gb = _conv_backward(gy, cols, weight, ctx.needs_input_grad[0])
+        return gx, gw, gb, g_gamma, g_beta, None, None
+
+
+class _ResidualBlock(torch.autograd.Function):
+    """:class:`ResidualTemporalBlock` as one autograd node: ``block₂(block₁(x) + time) + skip(x)`` for
+    ``x [B, C_in, H]`` and ``time [B, C_out]`` (the block's ``Linear(Mish(t_emb))``); ``skip_weight`` is ``None`` for
+    the identity."""
+
+    @staticmethod
+    def forward(ctx, x, time, w1, b1, gamma1, beta1, w2, b2, gamma2, beta2, skip_weight, skip_bias, groups: int,
+                eps: float):
+        y1, cols1 = _conv(x, w1, b1)
+        h, saved1 = _norm_mish(y1, gamma1, beta1, groups, eps)
+        y2, cols2 = _conv(h.add_(time.unsqueeze(2)), w2, b2)
+        out, saved2 = _norm_mish(y2, gamma2, beta2, groups, eps)
+        if skip_weight is None:
+            out.add_(x)
+        else:  # the 1×1 skip reads x as the centre tap of conv1's columns
+            k, c_in = w1.shape[2], x.shape[1]
+            centre = cols1.view(c_in, k, -1)[:, k // 2]
+            out.add_(_bch(torch.addmm(skip_bias.unsqueeze(1), skip_weight.view(-1, c_in), centre), x.shape[0]))
+        ctx.groups = groups
+        ctx.save_for_backward(cols1, cols2, w1, gamma1, w2, gamma2, skip_weight, *saved1, *saved2)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        _first_order_only()
+        cols1, cols2, w1, gamma1, w2, gamma2, skip_weight, *saved = ctx.saved_tensors
+        g = g.contiguous()
+        need_x = ctx.needs_input_grad[0]
+        gy2, g_gamma2, g_beta2 = _norm_mish_backward(g, saved[7:], gamma2, ctx.groups)
+        gh, gw2, gb2 = _conv_backward(gy2, cols2, w2, True)
+        gy1, g_gamma1, g_beta1 = _norm_mish_backward(gh, saved[:7], gamma1, ctx.groups)
+        gx, gw1, gb1 = _conv_backward(gy1, cols1, w1, need_x)
+        g_skip_w = g_skip_b = None
+        if skip_weight is None:
+            if need_x:
+                gx.add_(g)
+        else:
+            k, c_in = w1.shape[2], w1.shape[1]
+            gc = _cbh(g)
+            g_skip_w = torch.mm(gc, cols1.view(c_in, k, -1)[:, k // 2].t()).view_as(skip_weight)
+            g_skip_b = gc.sum(1)
+            if need_x:
+                gx.add_(_bch(torch.mm(skip_weight.view(-1, c_in).t(), gc), g.shape[0]))
+        return (gx, gh.sum(2), gw1, gb1, g_gamma1, g_beta1, gw2, gb2, g_gamma2, g_beta2, g_skip_w, g_skip_b, None,
+                None)
+
+
+def _downsample(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """``Conv1d(k=3, stride 2, padding 1)`` as one GEMM (autograd ops)."""
+    return _conv(x, conv.weight, conv.bias, stride=2)[0]
+
+
+def _upsample(x: torch.Tensor, conv: nn.ConvTranspose1d) -> torch.Tensor:
+    """``ConvTranspose1d(k=4, stride 2, padding 1)``, ``w [C_in, C_out, 4]``: ``y[2m] = w₁ᵀx[m] + w₃ᵀx[m−1]``,
+    ``y[2m+1] = w₀ᵀx[m+1] + w₂ᵀx[m]``, as two GEMMs over the columns ``(x[m−1], x[m])`` and ``(x[m], x[m+1])``
+    (autograd ops)."""
+    b, c, h = x.shape
+    cols = nn.functional.pad(x, (1, 1)).unfold(2, 3, 1).permute(3, 1, 0, 2).reshape(3 * c, b * h)  # rows (tap, c)
+    w = conv.weight[:, :, [3, 1, 2, 0]].permute(1, 2, 0).reshape(conv.weight.shape[1], 4 * c)
+    bias = conv.bias.unsqueeze(1)
+    even, odd = torch.addmm(bias, w[:, :2 * c], cols[:2 * c]), torch.addmm(bias, w[:, 2 * c:], cols[c:])
+    return torch.stack([even, odd], 2).view(-1, b, 2 * h).transpose(0, 1).contiguous()
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -185,6 +343,12 @@ class Conv1dBlock(nn.Sequential):
         super().__init__(nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
                          nn.GroupNorm(n_groups, c_out), nn.Mish())
 
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type not in FUSED_DEVICES:
+            return super().forward(x)
+        conv, norm = self[0], self[1]
+        return _ConvNormMish.apply(x, conv.weight, conv.bias, norm.weight, norm.bias, norm.num_groups, norm.eps)
+
 
 class ResidualTemporalBlock(nn.Module):
     """``out = block₂(block₁(x) + Linear(Mish(t_emb))) + skip(x)`` over ``x [B, C_in, H]``."""
@@ -197,8 +361,19 @@ class ResidualTemporalBlock(nn.Module):
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, t_emb: torch.Tensor) -> torch.Tensor:
+        if x.device.type in FUSED_DEVICES:
+            return self.fused(x, self.time(t_emb))
         out = self.block1(x) + self.time(t_emb)[:, :, None]
         return self.block2(out) + self.skip(x)
+
+    def fused(self, x: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
+        """The block on a CPU given its time projection ``time [B, C_out]`` (:class:`TemporalUnet` computes all blocks'
+        at once)."""
+        conv1, norm1, conv2, norm2, skip = self.block1[0], self.block1[1], self.block2[0], self.block2[1], self.skip
+        skip_weight, skip_bias = (skip.weight, skip.bias) if isinstance(skip, nn.Conv1d) else (None, None)
+        return _ResidualBlock.apply(x, time, conv1.weight, conv1.bias, norm1.weight, norm1.bias, conv2.weight,
+                                    conv2.bias, norm2.weight, norm2.bias, skip_weight, skip_bias, norm1.num_groups,
+                                    norm1.eps)
 
 
 class TemporalUnet(nn.Module):
@@ -235,19 +410,37 @@ class TemporalUnet(nn.Module):
                                            nn.ConvTranspose1d(c_in, c_in, 4, 2, 1)]))
         self.final = nn.Sequential(Conv1dBlock(dim, dim, kernel_size, n_groups), nn.Conv1d(dim, transition_dim, 1))
 
+    def _blocks(self) -> list[ResidualTemporalBlock]:
+        """The residual blocks in the order of the forward pass."""
+        return ([b for level in self.downs for b in level[:2]] + [self.mid1, self.mid2]
+                + [b for level in self.ups for b in level[:2]])
+
     def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        x = x.transpose(1, 2)
         t_emb = self.time_mlp(t)
+        fast = x.device.type in FUSED_DEVICES
+        if fast:  # Mish(t_emb) is the same in every block: one GEMM for all their time projections
+            blocks = self._blocks()
+            times = iter(torch.addmm(torch.cat([b.time[1].bias for b in blocks]), nn.functional.mish(t_emb),
+                                     torch.cat([b.time[1].weight for b in blocks]).t())
+                         .split([b.time[1].out_features for b in blocks], 1))
+
+        def res(block, h):
+            return block.fused(h, next(times)) if fast else block(h, t_emb)
+
+        x = x.transpose(1, 2)
         skips = []
         for res1, res2, down in self.downs:
-            x = res2(res1(x, t_emb), t_emb)
+            x = res(res2, res(res1, x))
             skips.append(x)
-            x = down(x)
-        x = self.mid2(self.mid1(x, t_emb), t_emb)
+            x = _downsample(x, down) if fast and isinstance(down, nn.Conv1d) else down(x)
+        x = res(self.mid2, res(self.mid1, x))
         for res1, res2, up in self.ups:
-            x = torch.cat([x, skips.pop()], dim=1)
-            x = up(res2(res1(x, t_emb), t_emb))
-        return self.final(x).transpose(1, 2)
+            x = res(res2, res(res1, torch.cat([x, skips.pop()], dim=1)))
+            x = _upsample(x, up) if fast else up(x)
+        if not fast:
+            return self.final(x).transpose(1, 2)
+        out = self.final[1]  # the 1×1 conv as a linear map on [B, H, C]
+        return nn.functional.linear(self.final[0](x).transpose(1, 2), out.weight[:, :, 0], out.bias)
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -436,11 +629,11 @@ class DiffuserLoss(LossModule):
         k = steps_done - 1
         if k % self.ema_every:
             return
-        for ema, cur in zip(self.ema_network.parameters(), self.network.parameters()):
-            if k < self.ema_start:
-                ema.copy_(cur)
-            else:
-                ema.lerp_(cur, 1.0 - self.ema_decay)
+        ema, cur = list(self.ema_network.parameters()), list(self.network.parameters())
+        if k < self.ema_start:
+            torch._foreach_copy_(ema, cur)
+        else:
+            torch._foreach_lerp_(ema, cur, 1.0 - self.ema_decay)  # bitwise the per-tensor lerp_
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -813,7 +1006,7 @@ def make_agent(cfg: dict, obs_dim: int, goal_dim: int, act_dim: int, device) -> 
     if p.get("guide") not in GUIDES:
         raise ValueError(f"planner.guide: unknown {p.get('guide')!r}; valid: none, qrl")
     loss = build_loss(cfg, obs_dim, act_dim, device)
-    optimizer = torch.optim.Adam(loss.network.parameters(), lr=cfg["optim"]["lr"])
+    optimizer = torch.optim.Adam(loss.network.parameters(), lr=cfg["optim"]["lr"], fused=True)
     policy = TensorDictModule(DiffuserPolicy(loss, p, seed=cfg.get("seed", 0)), in_keys=["observation", "goal"],
                               out_keys=["action"])
     return Agent(loss_module=loss, optimizers=[optimizer], policy=policy, on_step=loss.ema_step)
