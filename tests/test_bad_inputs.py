@@ -33,9 +33,6 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 RUNS = REPO / "results" / "runs"
 NO_WANDB = pytest.mark.skipif(importlib.util.find_spec("wandb") is not None, reason="wandb is installed here")
-RUNNER_PENDING = pytest.mark.xfail(strict=True, reason="runner.py fix pending (bench/suites/runner.py is its owner's)")
-RUNNER_WRAPS = pytest.mark.xfail(strict=True, reason="runner.py fix pending: runner.main prints its error line through "
-                                                     "rich markup, wrapped at the console width (80 off a terminal)")
 
 
 def row(argv: str, expected: str, *, marks=(), id: str | None = None):
@@ -195,34 +192,32 @@ ROWS = [
     row("perf --only qrl --out {tmp}/perf.txt", "--out {tmp}/perf.txt: the report is a .md file"),
     # ------------------------------------------------------------------ sweep
     row("sweep --suite nope --results-dir {res}",
-        "unknown suite 'nope'; valid: plan2vec_navigation", marks=RUNNER_WRAPS),
-    row(SWEEP_BARE + " --seeds -1", "bad --seeds '-1'", marks=RUNNER_WRAPS),
-    row(SWEEP_BARE + " --seeds 3-1", "bad --seeds '3-1': that is no seed at all", marks=RUNNER_WRAPS),
-    row(SWEEP_BARE + " --seeds x", "bad --seeds 'x': use a count (3)", marks=RUNNER_WRAPS),
+        "unknown suite 'nope'; valid: plan2vec_navigation"),
+    row(SWEEP_BARE + " --seeds -1", "bad --seeds '-1'"),
+    row(SWEEP_BARE + " --seeds 3-1", "bad --seeds '3-1': that is no seed at all"),
+    row(SWEEP_BARE + " --seeds x", "bad --seeds 'x': use a count (3)"),
     row(SWEEP_BARE + " --seeds 0,0", "bad --seeds '0,0': seed(s) [0] listed twice"),
-    row(SWEEP_BARE + " --seeds 0", "bad --seeds '0': that is no seed at all", marks=RUNNER_WRAPS),
+    row(SWEEP_BARE + " --seeds 0", "bad --seeds '0': that is no seed at all"),
     row(SWEEP_BARE + " --methods nope",
-        "unknown method 'nope' in suite qrl_maze2d; valid: qrl, crl", marks=RUNNER_WRAPS),
+        "unknown method 'nope' in suite qrl_maze2d; valid: qrl, crl"),
     row(SWEEP_BARE + " --columns giant", "unknown maze 'giant' in suite qrl_maze2d; valid: umaze"),
     row(SWEEP_BARE + " --profile huge", "unknown profile 'huge'; valid: paper, quick, smoke"),
-    row(SWEEP + " --jobs 0", "--jobs 0: need a whole number of at least 1", marks=RUNNER_WRAPS),
+    row(SWEEP + " --jobs 0", "--jobs 0: need a whole number of at least 1"),
     row(SWEEP + " --jobs x", "argument --jobs: invalid int value: 'x'"),
-    row(SWEEP + " --threads 0", "--threads 0: need a whole number of at least 1", marks=RUNNER_WRAPS),
-    row(SWEEP + " --set train.steps=-1", "train.steps=-1: must be ≥ 0", marks=RUNNER_WRAPS),
-    row(SWEEP + " --set eval.protocols=[bogus]", "--set eval.protocols: a sweep's protocols are its suite's",
-        marks=RUNNER_PENDING),
+    row(SWEEP + " --threads 0", "--threads 0: need a whole number of at least 1"),
+    row(SWEEP + " --set train.steps=-1", "train.steps=-1: must be ≥ 0"),
+    row(SWEEP + " --set eval.protocols=[bogus]", "--set eval.protocols: a sweep's protocols are its suite's"),
     row(SWEEP + " --set logger.backend=wandb", "logger.backend=wandb: the wandb package is not installed",
-        marks=[NO_WANDB, RUNNER_WRAPS]),
+        marks=NO_WANDB),
     row(SWEEP + " --executor bogus", "argument --executor: invalid choice: 'bogus'"),
     row("sweep --suite qrl_maze2d --results-dir {file}/x",
-        "--results-dir: folder {file}/x/runs/qrl_maze2d cannot be made: {file} is a file", marks=RUNNER_WRAPS),
-    row(SWEEP + " --timeout-min 0", "--timeout-min 0: must be ≥ 1", marks=RUNNER_PENDING),
-    row(SWEEP + " --gpus-per-run -1", "--gpus-per-run -1", marks=RUNNER_PENDING),
-    row(SWEEP + " --executor slurm", "--executor slurm: no SLURM here (srun not found)",
-        marks=[RUNNER_PENDING, pytest.mark.skipif(shutil.which("srun") is not None, reason="SLURM is here")]),
-    row(SWEEP + ' --set eval.protocols=["single_goal"]', "--set eval.protocols: a sweep's protocols are its suite's",
-        marks=RUNNER_PENDING),
-    row("sweep --suite qrl_maze2d --seeds x --results-dir {tmp}/new", "bad --seeds 'x'", marks=RUNNER_PENDING,
+        "--results-dir: folder {file}/x/runs/qrl_maze2d cannot be made: {file} is a file"),
+    row(SWEEP + " --timeout-min 0", "--timeout-min 0: must be ≥ 1"),
+    row(SWEEP + " --gpus-per-run -1", "--gpus-per-run -1"),
+    row(SWEEP + " --executor slurm", "--executor slurm: no SLURM here (srun not found on PATH)",
+        marks=pytest.mark.skipif(shutil.which("srun") is not None, reason="SLURM is here")),
+    row(SWEEP + ' --set eval.protocols=["single_goal"]', "--set eval.protocols: a sweep's protocols are its suite's"),
+    row("sweep --suite qrl_maze2d --seeds x --results-dir {tmp}/new", "bad --seeds 'x'",
         id="sweep --seeds x into a new --results-dir (creates runs/qrl_maze2d before refusing)"),
 ]
 
@@ -426,7 +421,7 @@ def _cell(m: dict) -> str:
 
 def markdown_table(before: list[dict], after: list[dict]) -> str:
     by_argv = {m["argv"]: m for m in before}
-    pending = {p.values[0]: "runner.py fix pending" for p in ROWS if any(k.name == "xfail" for k in p.marks)}
+    pending = {p.values[0]: "a known gap (xfail)" for p in ROWS if any(k.name == "xfail" for k in p.marks)}
     lines = ["| # | command | input | before | after | note |", "|---|---|---|---|---|---|"]
     for i, m in enumerate(after, 1):
         command, _, rest = m["argv"].partition(" ")

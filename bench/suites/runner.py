@@ -31,6 +31,7 @@ import importlib.util
 import json
 import os
 import shlex
+import shutil
 import statistics
 import sys
 import time
@@ -314,6 +315,17 @@ def build_plan(suite: dict, profile: str, seeds: list[int], methods: list[dict],
     return Plan(specs, missing)
 
 
+def check_execution(executor: str, timeout_min: int, gpus_per_run: float) -> None:
+    """The executor's settings, refused in one line before any work."""
+    if isinstance(timeout_min, bool) or not isinstance(timeout_min, int) or timeout_min < 1:
+        raise UsageError(f"--timeout-min {timeout_min!r}: must be ≥ 1 (whole minutes per run)")
+    if isinstance(gpus_per_run, bool) or not isinstance(gpus_per_run, (int, float)) or gpus_per_run < 0:
+        raise UsageError(f"--gpus-per-run {gpus_per_run!r}: need a number of at least 0")
+    if executor == "slurm" and shutil.which("srun") is None:
+        raise UsageError("--executor slurm: no SLURM here (srun not found on PATH); valid here: local, serial, "
+                         "submitit-local, ray")
+
+
 def schedule_weight(method: dict) -> float:
     weight = method.get("schedule_weight", 1.0)
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight > 0:
@@ -534,19 +546,24 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     suite = load_suite(suite_name)
     backend = backend or suite_backend(suite)
     check_profile(suite, profile)
-    runs_folder = Path(results_dir) / "runs" / suite["name"]
-    try:
-        check_writable(runs_folder, what="--results-dir: folder")  # read-only, misnamed or full: fails here
-    except OSError as error:
-        raise UsageError(str(error)) from None
+    check_execution(executor, timeout_min, gpus_per_run)
     seed_list = parse_seeds(seeds, suite.get("default_seeds", (0, 1, 2))) if not isinstance(seeds, list) else seeds
     chosen_methods = select_methods(suite, methods)
     chosen_columns = select_columns(suite, columns)
     overrides = list(overrides or [])
+    for assignment in overrides:
+        if assignment.split("=", 1)[0].strip() == "eval.protocols":
+            raise UsageError(f"--set eval.protocols: a sweep's protocols are its suite's settings (got {assignment!r}); "
+                             f"choose rows with --methods, or run other protocols with python -m bench train")
 
     # threads are needed in the specs; size jobs after we know how many runs remain
     n_upper = len(chosen_methods) * len(chosen_columns) * len(seed_list)
     n_jobs, n_threads = ex.plan_resources(n_upper, jobs, threads)
+    runs_folder = Path(results_dir) / "runs" / suite["name"]
+    try:  # read-only, misnamed or full: fails here, after every choice was checked and before any folder is made
+        check_writable(runs_folder, what="--results-dir: folder")
+    except OSError as error:
+        raise UsageError(str(error)) from None
     plan = build_plan(suite, profile, seed_list, chosen_methods, chosen_columns, overrides, results_dir, backend,
                       threads=n_threads, command=command)
     res = SweepResult(planned=len(plan.specs), not_implemented=plan.not_implemented)
@@ -706,7 +723,7 @@ def main(args: argparse.Namespace, backend: Backend | None = None, console=None,
                     command=sweep_command(args), timeout_min=args.timeout_min, gpus_per_run=args.gpus_per_run,
                     slurm_partition=args.slurm_partition)
     except UsageError as e:
-        console.print(f"[red]error: {e}")
+        console.print(f"error: {e}", style="red", markup=False, highlight=False, soft_wrap=True)  # one line
         return 2
     if res.interrupted:
         return 130
