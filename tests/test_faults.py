@@ -527,3 +527,40 @@ def test_a_full_disk_at_the_weights_write_costs_no_finished_run(umaze_name, data
     monkeypatch.setattr(artifacts, "save_torch", original)
     assert maze2d.rescore(tmp_path / "runs" / "smoke-seed0.json") == record["metrics"]  # loaded from the rescue
     assert suites.kept_weights_problem(tmp_path / "runs" / "smoke-seed0.json", record) is None
+
+
+def test_a_planted_pickle_in_a_checkpoint_runs_no_code_and_the_run_starts_over(tmp_path, tally):
+    import warnings
+
+    import torch
+
+    from bench.core import loop
+    from tests.test_artifacts import _Planted
+
+    target = tmp_path / "pwned"
+    path = tmp_path / "run.work" / "checkpoint.pt"
+    path.parent.mkdir()
+    torch.save({"step": 5, "config_hash": "h", "agent": _Planted(target)}, path)
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        assert loop.Checkpoint(path, 1, "h").restore(agent=None) == (0, [], {})
+    tally.fault("planted pickle in a checkpoint")
+    tally.planted_ran += target.exists()
+    assert not target.exists() and path.with_name("checkpoint.pt.damaged").exists()
+
+
+def test_pointing_a_sweep_at_another_data_folder_keeps_every_committed_record(tmp_path, tally):
+    """Issue 33's ``--set dataset.root=…``: planning the committed Maze2D table with another data folder (the
+    default one named explicitly, then a new one) finds every committed record ok: none is moved aside or rerun."""
+    from bench.suites.runner import build_plan, suite_backend
+
+    suite = suites.load_suite(SUITE)
+    backend = suite_backend(suite)
+    (tmp_path / "elsewhere").mkdir()
+    for root in (REPO / "datasets", tmp_path / "elsewhere"):
+        plan = build_plan(suite, "quick", [0, 1, 2], suite["methods"], suite["columns"], [f"dataset.root={root}"],
+                          str(REPO / "results"), backend)
+        states = [suites.classify_record(s.record_path, s.config_hash)[0] for s in plan.specs]
+        tally.fault("dataset.root changed")
+        tally.lost += sum(state != "ok" for state in states)
+        assert states == ["ok"] * len(plan.specs) == ["ok"] * 90
