@@ -247,7 +247,7 @@ def sweep_then_report(args, backend=None, console=None, on_result=None) -> int:
 
     console = console or Console(stderr=True)
     code = runner.main(args, backend=backend, console=console, on_result=on_result)
-    if code in (0, 1) and not args.no_report:
+    if code in (0, 1) and not args.no_report and not args.dry_run:
         try:
             out = report.generate(args.suite, args.results_dir, profile=args.profile, console=console)
         except OSError as error:  # a full or read-only disk: the records are safe; the report is regenerated later

@@ -729,3 +729,25 @@ def test_the_sweep_eta_is_the_mean_pace_so_far_and_does_not_expire(monkeypatch):
         clock[0] += 300
         sweep_ui.refresh()
     assert "ETA 0:42:00" in console.file.getvalue()
+
+
+def test_a_dry_run_prints_the_cost_and_touches_nothing(tmp_path):
+    """``bench sweep --dry-run``: per method the planned, done and remaining runs, each at the median of its
+    finished records, else (paper) the device check's projection of its updates; nothing is run or written."""
+    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc", "--columns", "umaze", "--seeds", "1",
+                                  "--executor", "serial"), backend=FAKE, console=quiet()) == 0
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    c = quiet()
+    assert runner.main(sweep_args(tmp_path, "--methods", "gcbc,qrl", "--columns", "umaze", "--seeds", "2",
+                                  "--dry-run"), backend=FAKE, console=c) == 0
+    text = console_text(c)
+    assert "| gcbc | 2 | 1 | 1 | 0 min | finished records |" in text  # the fake run took ~1 s
+    assert "| qrl | 2 | 0 | 2 | — | nothing to go by |" in text and "2 run(s) with nothing to go by" in text
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before and len(calls(tmp_path)) == 1
+    (tmp_path / "results" / "perf-paper-cpu.json").write_text(json.dumps({"updates": [
+        {"name": "qrl update", "projected_updates_h": 810.0}]}))
+    c = quiet()
+    assert runner.main(sweep_args(tmp_path, "--methods", "qrl", "--columns", "umaze", "--seeds", "1", "--dry-run",
+                                  "--profile", "paper"), backend=FAKE, console=c) == 0
+    assert "| qrl | 1 | 0 | 1 | 810.0 h | qrl update, the paper updates timed on this CPU (perf-paper-cpu.json) |" \
+        in console_text(c)

@@ -373,6 +373,58 @@ def estimate(queue: list[RunSpec], jobs: int) -> tuple[float | None, str]:
     return max(workers), line
 
 
+# The device check's names for a method's paper update (bench/perf/gpu_check.py); a method not named here is named
+# "<method> update" there, and a method with no update there (planners, acting, heuristics) has no projection.
+PROJECTED_UPDATE = {"vip_rwr": "VIP representation update", "vip_bc": "VIP representation update",
+                    "indomain_vip_rwr": "VIP representation update", "indomain_vip_bc": "VIP representation update",
+                    "r3m_rwr": "R3M representation update", "r3m_bc": "R3M representation update",
+                    "plan2vec": "Plan2Vec Φ update", "vae": "VAE update"}
+PROJECTION_FILES = (("perf-gpu.json", "the device check on its GPU"),
+                    ("perf-paper-cpu.json", "the paper updates timed on this CPU"))
+
+
+def paper_projections(results_dir: str | os.PathLike) -> tuple[dict[str, float], str]:
+    """``({update name: projected hours of a paper run's updates}, source)`` from the device check's measurements
+    (``make gpu-check``: ``results/perf-gpu.json`` when a GPU ran it, else ``results/perf-paper-cpu.json``)."""
+    for name, source in PROJECTION_FILES:
+        try:
+            rows = json.loads((Path(results_dir) / name).read_text())["updates"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        return ({r["name"]: float(r["projected_updates_h"]) for r in rows
+                 if isinstance(r, dict) and r.get("projected_updates_h") is not None}, f"{source} ({name})")
+    return {}, "no device check measured yet"
+
+
+def dry_run_table(plan: Plan, profile: str, results_dir: str | os.PathLike, jobs: int) -> str:
+    """``bench sweep --dry-run``: per method, the planned runs, how many are done, and the cost of the rest: the
+    median of its finished records of the same column and profile, else (paper) the device check's projection of a
+    paper run's updates (evaluation not included)."""
+    projections, source = paper_projections(results_dir)
+    lines = [f"dry run: {len(plan.specs)} runs planned at profile {profile}; nothing is built, run, moved or written",
+             "| method | runs | done | to run | per run | from |", "|---|---|---|---|---|---|"]
+    total_h, unknown = 0.0, 0
+    for method in dict.fromkeys(s.method for s in plan.specs):
+        specs = [s for s in plan.specs if s.method == method]
+        todo = [s for s in specs if classify_record(s.record_path, s.config_hash)[0] != "ok"]
+        times = [statistics.median(t) for s in todo if (t := past_run_times(s))]
+        update = PROJECTED_UPDATE.get(method, f"{method} update")
+        if times:
+            per_run_h, origin = statistics.median(times) / 3600, "finished records"
+        elif profile == "paper" and update in projections:
+            per_run_h, origin = projections[update], f"{update}, {source}"
+        else:
+            per_run_h, origin = None, "nothing to go by"
+        if todo and per_run_h is None:
+            unknown += len(todo)
+        total_h += (per_run_h or 0.0) * len(todo)
+        cost = "—" if per_run_h is None else (f"{per_run_h * 60:,.0f} min" if per_run_h < 2 else f"{per_run_h:,.1f} h")
+        lines.append(f"| {method} | {len(specs)} | {len(specs) - len(todo)} | {len(todo)} | {cost} | {origin} |")
+    lines.append(f"total: about {total_h:,.1f} h of run time, {total_h / max(1, jobs):,.1f} h of wall time on {jobs} "
+                 f"worker(s)" + (f"; {unknown} run(s) with nothing to go by not counted" if unknown else ""))
+    return "\n".join(lines)
+
+
 def dependents_first(specs: list[RunSpec]) -> list[RunSpec]:
     """``specs`` with the runs that others in ``specs`` wait on moved forward (most dependents first), so that the
     runs they unlock can fill a free worker while the independent runs still train; among equals the heaviest
@@ -440,6 +492,7 @@ def rerun_for_weights(specs: list[RunSpec], todo: list[RunSpec], schema: int, re
 # -------------------------------------------------------------------------------------------------------- sweep
 @dataclasses.dataclass
 class SweepResult:
+    dry_run: bool = False
     planned: int = 0
     skipped: int = 0
     ran: int = 0
@@ -537,7 +590,7 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
           ray_address: str | None = None, retry_failed: bool = False, fresh: bool = False,
           backend: Backend | None = None,
           console=None, progress: bool = True, on_result=None, command: str = "", timeout_min: int = 1440,
-          gpus_per_run: float = 0, slurm_partition: str | None = None) -> SweepResult:
+          gpus_per_run: float = 0, slurm_partition: str | None = None, dry_run: bool = False) -> SweepResult:
     """Plan, classify and run a suite's runs (module docstring); the report is the caller's (``bench sweep``
     writes it after this returns)."""
     from rich.console import Console
@@ -560,13 +613,18 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
     n_upper = len(chosen_methods) * len(chosen_columns) * len(seed_list)
     n_jobs, n_threads = ex.plan_resources(n_upper, jobs, threads)
     runs_folder = Path(results_dir) / "runs" / suite["name"]
-    try:  # read-only, misnamed or full: fails here, after every choice was checked and before any folder is made
-        check_writable(runs_folder, what="--results-dir: folder")
-    except OSError as error:
-        raise UsageError(str(error)) from None
+    if not dry_run:
+        try:  # read-only, misnamed or full: fails here, after every choice was checked and before any folder is made
+            check_writable(runs_folder, what="--results-dir: folder")
+        except OSError as error:
+            raise UsageError(str(error)) from None
     plan = build_plan(suite, profile, seed_list, chosen_methods, chosen_columns, overrides, results_dir, backend,
                       threads=n_threads, command=command)
     res = SweepResult(planned=len(plan.specs), not_implemented=plan.not_implemented)
+    if dry_run:  # what would run and what it would cost; nothing is moved, built, run or written
+        console.print(dry_run_table(plan, profile, results_dir, n_jobs), highlight=False, markup=False, soft_wrap=True)
+        res.dry_run = True
+        return res
     for display, reason in plan.not_implemented:
         console.print(f"[yellow]{display}: {reason} — listed in the report, not run")
 
@@ -696,6 +754,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--slurm-partition", default=None)
     parser.add_argument("--no-progress", action="store_true", help="no live progress display")
     parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print what would run and its estimated cost (finished records; for paper, the device "
+                             "check's projections), then stop: nothing is built, run, moved or written")
     return parser
 
 
@@ -721,7 +782,7 @@ def main(args: argparse.Namespace, backend: Backend | None = None, console=None,
                     threads=args.threads, ray_address=args.ray_address, retry_failed=args.retry_failed, fresh=args.fresh,
                     backend=backend, console=console, progress=not args.no_progress, on_result=on_result,
                     command=sweep_command(args), timeout_min=args.timeout_min, gpus_per_run=args.gpus_per_run,
-                    slurm_partition=args.slurm_partition)
+                    slurm_partition=args.slurm_partition, dry_run=args.dry_run)
     except UsageError as e:
         console.print(f"error: {e}", style="red", markup=False, highlight=False, soft_wrap=True)  # one line
         return 2
