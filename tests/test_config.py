@@ -99,3 +99,28 @@ def test_type_and_range_checks_themselves():
     check_ranges({"x": {"y": 5}}, {"x.y": (0, 10), "missing.key": (0, 1)})
     with pytest.raises(ConfigError, match=r"x.y=11: must be in \[0, 10\]"):
         check_ranges({"x": {"y": 11}}, {"x.y": (0, 10)})
+
+
+def test_every_table_states_its_precision_and_the_run_skeleton_applies_it(tmp_path):
+    """TF32 is a config value (torch's defaults, which the authors' code runs with), set by the one run skeleton."""
+    import torch
+
+    from bench.core.config import PRECISION
+    from bench.core.run import execute
+    from bench.experiments import maze2d, nav, value_recovery, vip
+
+    for resolved in (maze2d.resolve("gcbc", "umaze", "quick"), vip.resolve("vip_rwr", "reach", "quick"),
+                     nav.resolve("sptm", "tiny", "quick"), value_recovery.resolve("mc_qrl", "mountaincar", "quick")):
+        assert resolved["precision"] == PRECISION == {"matmul_tf32": False, "cudnn_tf32": True}
+    cfg = maze2d.resolve("gcbc", "umaze", "smoke", 0, ["precision.matmul_tf32=true", "precision.cudnn_tf32=false"])
+    seen = {}
+
+    def body(run, quiet):
+        seen["flags"] = (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32)
+
+    before = (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32)
+    try:
+        assert execute(cfg, tmp_path / "r.json", body, "cpu")["status"] == "ok"
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before
+    assert seen["flags"] == (True, False)

@@ -12,6 +12,10 @@ from pathlib import Path
 from typing import Any, Iterable
 
 PROFILE_NAMES = ("paper", "quick", "smoke")
+# Every run's ``precision`` section: whether CUDA matmuls and cuDNN convolutions may use TF32 (no effect on CPU).
+# These are torch's own defaults, which the authors' code runs with; ``--set precision.matmul_tf32=true`` trades
+# about 3 decimal digits of each product for the tensor cores' speed.
+PRECISION = {"matmul_tf32": False, "cudnn_tf32": True}
 
 
 class ConfigError(ValueError):

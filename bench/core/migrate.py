@@ -17,7 +17,9 @@ kept inside ``metrics`` move to ``timing``, and the Maze2D phase times take the 
 ``runner.display``; a failure without a ``cause`` gets the one its reason shows (``ArtifactError`` → inputs, an
 executor's loss → process, else run), the only place a reason is read; the hashes are recomputed, now without the
 data and cache folders (``bench.core.records.EXECUTION_KEYS``), and kept weights remember the hash they were saved
-under (``weights.saved_under_hash``), so ``bench eval`` still loads them.
+under (``weights.saved_under_hash``), so ``bench eval`` still loads them. Two sections the code used implicitly are
+stated: every config's ``precision`` (torch's TF32 defaults, ``bench.core.config.PRECISION``) and the VIP table's repr
+defaults.
 
 Deviation rows (:func:`migrate_deviations`, no schema change): a suite record's ``runner.deviations`` (and, for a suite
 with ``setting_notes``, ``runner.setting_differences``) that is not rows yet — the docstring text that records held
@@ -202,6 +204,11 @@ def _migrate_2_to_3(record: dict) -> dict:
         failure["cause"] = next((c for prefix, c in _FAILURE_PREFIXES_V3 if reason.startswith(prefix)), "run")
         if "KeyboardInterrupt" in str(failure.get("traceback") or "") + reason:  # an interrupt a library turned into
             failure["cause"] = "process"  # its own error: not the run's fault, a plain sweep reruns it
+    if isinstance(out.get("config"), dict) and "precision" not in out["config"]:  # torch's TF32 defaults, stated
+        out["config"]["precision"] = {"matmul_tf32": False, "cudnn_tf32": True}
+        out["config_hash"] = config_hash(out["config"])
+        if isinstance(out.get("runner"), dict) and "config_hash" in out["runner"]:
+            out["runner"]["config_hash"] = out["config_hash"]
     repr_cfg = (out.get("config") or {}).get("repr")
     if out.get("suite") == "vip_offline_rl" and isinstance(repr_cfg, dict):  # the VIP table's implicit defaults
         out["config"]["repr"] = {**repr_cfg, **{k: v for k, v in _VIP_DEFAULTS_V3[repr_cfg.get("kind")].items()

@@ -122,12 +122,15 @@ class Run:
 
 def execute(cfg: dict, record_path: str | Path, body: Callable[[Run, bool], None], device: str,
             quiet: bool = True) -> dict:
-    """``body(run, quiet)`` with ``cfg["threads"]`` torch threads, under the failure rule (module docstring); the
+    """``body(run, quiet)`` with ``cfg["threads"]`` torch threads and its ``precision`` (TF32 on CUDA or not), under
+    the failure rule (module docstring); the
     record written atomically (a failed record never replaces an existing one: ``bench.core.records.write_record``)
     and returned."""
     import torch
 
     torch.set_num_threads(int(cfg["threads"]))
+    torch.backends.cuda.matmul.allow_tf32 = bool(cfg["precision"]["matmul_tf32"])  # bench.core.config.PRECISION
+    torch.backends.cudnn.allow_tf32 = bool(cfg["precision"]["cudnn_tf32"])
     started = time.perf_counter()
     run = Run(cfg, record_path, device)
     try:

@@ -24,8 +24,8 @@ import torch
 
 from algos import registry
 from bench.core import artifacts, deviations as deviations_data, loop
-from bench.core.config import (CEILINGS, ConfigError, apply_override, check_choices, check_common, check_names,
-                               check_profile, check_ranges, deep_merge)
+from bench.core.config import (CEILINGS, PRECISION, ConfigError, apply_override, check_choices, check_common,
+                               check_names, check_profile, check_ranges, deep_merge)
 from bench.core.records import SCHEMA_VERSION, check_writable, config_hash, read_record
 from bench.core.run import Run, execute
 from bench.tasks.maze2d import critic_probe, datasets, evaluate, pictures
@@ -65,6 +65,7 @@ def base_config(profile: str) -> dict:
         "schema": SCHEMA_VERSION,
         "device": "cpu",
         "threads": 1,
+        "precision": dict(PRECISION),
         "dataset": {"size": None, "seed": 0, "root": None},
         "train": {"steps": 1000, "batch_size": 256, "eval_every": 0, "log_every": 100, "checkpoint_every": 0},
         "sampler": {"goals": {}, "success_radius": 0.45},

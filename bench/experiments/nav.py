@@ -41,7 +41,7 @@ from algos import plan2vec as p2v
 from algos import registry
 from bench.core import artifacts, deviations as deviations_data, loop
 from bench.core.artifacts import dataset_root
-from bench.core.config import apply_override, check_choices, check_common, check_ranges
+from bench.core.config import PRECISION, apply_override, check_choices, check_common, check_ranges
 from bench.core.records import SCHEMA_VERSION
 from bench.core.run import Run, execute
 from bench.tasks.nav import data as nav_data
@@ -100,7 +100,7 @@ def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: It
     nav_data.check_profile(profile)
     cfg = {
         "schema": SCHEMA_VERSION, "suite": SUITE, "method": method, "column": layout, "profile": profile,
-        "seed": int(seed), "device": "cpu", "threads": 1,
+        "seed": int(seed), "device": "cpu", "threads": 1, "precision": dict(PRECISION),
         "data": {"profile": profile, "seed": 0, "root": None},
         **copy.deepcopy(spec.profile_table()[profile]),
         "local_metric": copy.deepcopy(p2v.LOCAL_METRIC[profile]),

@@ -30,7 +30,7 @@ import torch
 from algos import registry
 from bench.core import artifacts, loop
 from bench.core import deviations as deviations_data
-from bench.core.config import apply_override, check_common, check_ranges
+from bench.core.config import PRECISION, apply_override, check_common, check_ranges
 from bench.core.records import SCHEMA_VERSION
 from bench.core.run import Run, execute
 from bench.tasks.mountaincar import data as mc_data
@@ -93,7 +93,7 @@ def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: It
     if profile not in method_profiles:
         raise ValueError(f"method {method!r} has no profile {profile!r}; valid: {', '.join(method_profiles)}")
     cfg = {"schema": SCHEMA_VERSION, "suite": SUITE, "method": method, "column": column, "profile": profile,
-           "seed": int(seed), "device": "cpu", "threads": 1, "data": {"profile": profile, "seed": 0, "root": None},
+           "seed": int(seed), "device": "cpu", "threads": 1, "precision": dict(PRECISION), "data": {"profile": profile, "seed": 0, "root": None},
            "state_features": STATE_FEATURES,
            **copy.deepcopy(method_profiles[profile]), "eval": copy.deepcopy(EVAL[profile])}
     cfg["train"].setdefault("checkpoint_every", max(int(cfg["train"]["steps"]) // 10, 1))

@@ -56,7 +56,7 @@ from bench.core import deviations as deviations_data
 from bench.core import artifacts, loop
 from bench.core.agent import Agent
 from bench.core.artifacts import dataset_root
-from bench.core.config import apply_override, check_common, check_ranges
+from bench.core.config import PRECISION, apply_override, check_common, check_ranges
 from bench.core.records import SCHEMA_VERSION
 from bench.core.run import Run, execute
 from bench.tasks.fetch import data as vip_data
@@ -121,7 +121,7 @@ def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: It
                               else base["policy"]["tau"])
     cfg = {
         "schema": SCHEMA_VERSION, "suite": SUITE, "method": method, "column": task, "profile": profile,
-        "seed": int(seed), "device": "cpu", "threads": 1,
+        "seed": int(seed), "device": "cpu", "threads": 1, "precision": dict(PRECISION),
         "data": {"profile": profile, "seed": 0, "root": None},
         "repr": repr_cfg,
         "policy": policy,
