@@ -136,6 +136,8 @@ ROWS = [
     row(VIP + " --set data.root={file}/x", "data.root={file}/x: {file} is a file, not a folder"),
     row(VIP + " --set eval.protocols=[\"x\"]", "eval.protocols of a VIP-table run must be ['fixed_goal']"),
     row(NAV + " --set eval.epsilon=2", "eval.epsilon=2: must be in [0.0, 1.0]"),
+    row(VIP + " --set device=cuda", "device=cuda: the VIP-table experiment trains and evaluates on the CPU only"),
+    row(NAV + " --set device=cuda", "device=cuda: the navigation experiment trains and evaluates on the CPU only"),
     row(NAV + " --set train.steps=100000000", "train.steps=100000000: must be ≤ 10000000"),
     row(VR + " --set train.steps=0", "train.steps=0: must be in [1, 10000000]"),
     row(VR + " --set state_features=pixels", "state_features='pixels'; valid: onehot, coordinates"),

@@ -233,3 +233,11 @@ def check_choices(cfg: dict, choices: dict[str, Iterable]) -> None:
         value = get_dotted(cfg, key)
         if value is not None and value not in valid:
             raise ConfigError(f"{key} = {value!r}; valid: {', '.join(map(str, valid))}")
+
+
+def check_cpu_only(cfg: dict, table: str) -> None:
+    """A table whose experiment trains on the CPU only refuses another ``device`` before any work, rather than
+    ignoring it."""
+    if str(cfg["device"]) != "cpu":
+        raise ConfigError(f"device={cfg['device']}: the {table} experiment trains and evaluates on the CPU only "
+                          f"(its data pipeline is not device-aware yet); valid: cpu")

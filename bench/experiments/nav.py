@@ -41,7 +41,7 @@ from algos import plan2vec as p2v
 from algos import registry
 from bench.core import artifacts, deviations as deviations_data, loop
 from bench.core.artifacts import dataset_root
-from bench.core.config import PRECISION, apply_override, check_choices, check_common, check_ranges
+from bench.core.config import PRECISION, apply_override, check_cpu_only, check_choices, check_common, check_ranges
 from bench.core.records import SCHEMA_VERSION
 from bench.core.run import Run, execute
 from bench.tasks.nav import data as nav_data
@@ -116,6 +116,7 @@ def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: It
     if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
         raise ValueError(f"eval.protocols of a navigation run must be [{PROTOCOL!r}], got {cfg['eval']['protocols']}")
     check_ranges(cfg, {**RANGES, **spec.ranges})
+    check_cpu_only(cfg, "navigation")
     check_common(cfg)
     check_choices(cfg, spec.choices)  # before any work, not at make_agent
     return cfg

@@ -56,7 +56,7 @@ from bench.core import deviations as deviations_data
 from bench.core import artifacts, loop
 from bench.core.agent import Agent
 from bench.core.artifacts import dataset_root
-from bench.core.config import PRECISION, apply_override, check_common, check_ranges
+from bench.core.config import PRECISION, apply_override, check_cpu_only, check_common, check_ranges
 from bench.core.records import SCHEMA_VERSION
 from bench.core.run import Run, execute
 from bench.tasks.fetch import data as vip_data
@@ -135,6 +135,7 @@ def resolve(method: str, column: str, profile: str, seed: int = 0, overrides: It
     if list(cfg["eval"]["protocols"]) != [PROTOCOL]:
         raise ValueError(f"eval.protocols of a VIP-table run must be [{PROTOCOL!r}], got {cfg['eval']['protocols']}")
     check_ranges(cfg, RANGES)
+    check_cpu_only(cfg, "VIP-table")
     check_common(cfg)
     return cfg
 
