@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -41,13 +42,31 @@ def umaze_data(umaze_name, datasets_root):
     return datasets.load(umaze_name, root=datasets_root)
 
 
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """A data root built once for the whole test session: with pytest-xdist its workers share it (the first builds
+    it under a lock, the others wait, then read it). Tests only read it; they copy it before changing anything."""
+    from bench.core import artifacts
+
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # this session's folder, which its workers share
+    root = base / f"shared-{name}"
+    with artifacts.exclusive(root):
+        if not (root / ".built").exists():
+            build(root)
+            (root / ".built").write_text("built\n")
+    return root
+
+
 @pytest.fixture(scope="session")
 def nav_tiny_smoke(tmp_path_factory):
-    """``(root, manifest)`` of the tiny street layout's smoke data set (rendered once per test worker)."""
+    """``(root, manifest)`` of the tiny street layout's smoke data set (rendered once per test session)."""
+    import json
+
     from bench.tasks.nav import data as nav_data
 
-    root = tmp_path_factory.mktemp("navdata")
-    return root, nav_data.build("tiny", "smoke", 0, root=root, quiet=True)
+    root = built_once(tmp_path_factory, "navdata", lambda r: nav_data.build("tiny", "smoke", 0, root=r, quiet=True))
+    return root, json.loads(nav_data.manifest_path(nav_data.data_name("tiny", "smoke", 0), root).read_text())
 
 
 VIP_SMOKE_TASKS = ("reach", "slide")
@@ -55,9 +74,9 @@ VIP_SMOKE_TASKS = ("reach", "slide")
 
 @pytest.fixture(scope="session")
 def vip_smoke_root(tmp_path_factory):
-    """A root holding the VIP table's smoke demo sets of ``VIP_SMOKE_TASKS`` and its smoke corpus."""
+    """A root holding the VIP table's smoke demo sets of ``VIP_SMOKE_TASKS`` and its smoke corpus (built once per test
+    session)."""
     from bench.tasks.fetch import data as vip_data
 
-    root = tmp_path_factory.mktemp("vip_smoke")
-    vip_data.build_all("smoke", seed=0, root=root, tasks=VIP_SMOKE_TASKS, quiet=True)
-    return root
+    return built_once(tmp_path_factory, "vip_smoke", lambda r: vip_data.build_all(
+        "smoke", seed=0, root=r, tasks=VIP_SMOKE_TASKS, quiet=True))
