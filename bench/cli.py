@@ -87,8 +87,6 @@ def _rounded(value):
 def _cmd_train(args) -> int:
     """``bench train --suite S --method M --column C``: one run of any table, through its experiment (as a sweep runs
     it, without the runner's stamp)."""
-    import types
-
     from rich.console import Console
 
     from bench.core.records import RUN_DISK_BYTES, check_writable, config_hash
@@ -114,7 +112,7 @@ def _cmd_train(args) -> int:
         check_writable(out.parent, RUN_DISK_BYTES.get(args.profile, max(RUN_DISK_BYTES.values())), what="--out folder")
     except OSError as error:
         raise ValueError(str(error)) from None
-    backend.prepare([types.SimpleNamespace(cfg=cfg, column=column)], Console(stderr=True, quiet=args.quiet))
+    backend.prepare([cfg], Console(stderr=True, quiet=args.quiet))
     run = runner.import_callable(backend.job)
     record = run(cfg, out, quiet=args.quiet)
     summary = {p: {k: _rounded(v) for k, v in m.items() if not isinstance(v, (list, dict))}

@@ -84,6 +84,6 @@ def fake_job(cfg: dict, record_path: str) -> dict:
 
 FAKE = runner.Backend(resolve=fake_resolve, job="tests.fakes:fake_job",
                       implemented=lambda algo: (bool(algo), "" if algo else "not implemented (null)"),
-                      prepare=lambda specs, console: None,
+                      prepare=lambda cfgs, console: None,
                       deviations=lambda algo: [{"value": f"{algo} value", "paper": "paper value", "why": "a test"}],
                       differences=[{"value": "fake setting", "paper": "paper setting", "why": "a test"}])

@@ -122,12 +122,12 @@ def save_torch(path: str | os.PathLike, payload: Any) -> str:
     return sha256_file(path)
 
 
-def save_kept_weights(path: str | os.PathLike, payload: Any, identity: Iterable[str]) -> dict:
-    """A finished run's weights at ``path``; on a full or read-only disk they go to the first rescue folder that takes
-    them (``bench.core.records.rescue_dirs``, named by ``identity``: suite, method, column) instead of costing the
-    run, with one line saying where and where to move them. Returns the record's ``weights`` entry:
-    ``{"file", "sha256"}`` and, when rescued, ``"rescued_at"`` (where :func:`kept_weights_path` finds them)."""
-    from bench.core.records import DISK_ERRNOS, rescue_dirs
+def save_kept_weights(path: str | os.PathLike, payload: Any, identity: dict) -> dict:
+    """A finished run's weights at ``path``; on a full or read-only disk they go to the rescue folder
+    (``bench.core.records.rescue``, named by ``identity``'s suite, method and column) instead of costing the run, with
+    one line saying where and where to move them. Returns the record's ``weights`` entry: ``{"file", "sha256"}``
+    and, when rescued, ``"rescued_at"`` (where :func:`kept_weights_path` finds them)."""
+    from bench.core.records import DISK_ERRNOS, rescue, rescue_name
 
     path = Path(path)
     try:
@@ -135,16 +135,13 @@ def save_kept_weights(path: str | os.PathLike, payload: Any, identity: Iterable[
     except OSError as error:
         if error.errno not in DISK_ERRNOS:
             raise
-        for folder in rescue_dirs():
-            target = folder / "-".join([*identity, path.name])
-            try:
-                sha = save_torch(target, payload)
-            except OSError:
-                continue
-            note(f"warning: the weights of {path} could not be written ({error.strerror or error}); kept at {target}: "
-                 f"move them to {path} once there is room")
-            return {"file": path.name, "sha256": sha, "rescued_at": str(target)}
-        raise
+        written: dict = {}
+        target = rescue(rescue_name(identity, path), lambda at: written.update(sha256=save_torch(at, payload)))
+        if target is None:
+            raise
+        note(f"warning: the weights of {path} could not be written ({error.strerror or error}); kept at {target}: "
+             f"move them to {path} once there is room")
+        return {"file": path.name, "sha256": written["sha256"], "rescued_at": str(target)}
 
 
 def kept_weights_path(record_path: str | os.PathLike, kept: dict) -> Path:

@@ -121,13 +121,20 @@ def _migrate_1_to_2(record: dict) -> dict:
                                                           VALUE_MAPS_V2)
         cfg["schema"] = 2
         out["config"] = cfg
-        digest = config_hash(cfg)
-        if "config_hash" in out:
-            out["config_hash"] = digest
-        if isinstance(out.get("runner"), dict) and "config_hash" in out["runner"]:
-            out["runner"]["config_hash"] = digest
+        _rehash(out, add=False)
     out["schema"] = 2
     return out
+
+
+def _rehash(record: dict, add: bool = True) -> str:
+    """Set the record's config hash (``add``: even where it had none) and the runner's stamped one to its config's
+    hash; returns it."""
+    digest = config_hash(record["config"])
+    if add or "config_hash" in record:
+        record["config_hash"] = digest
+    if isinstance(record.get("runner"), dict) and "config_hash" in record["runner"]:
+        record["runner"]["config_hash"] = digest
+    return digest
 
 
 def _suite_of(record: dict, cfg: dict) -> str | None:
@@ -157,13 +164,14 @@ def _migrate_2_to_3(record: dict) -> dict:
             cfg.pop("algo")
         cfg = _renamed(cfg, _IDENTITY_V3)
         cfg.setdefault("suite", suite)
+        cfg.setdefault("precision", {"matmul_tf32": False, "cudnn_tf32": True})  # torch's TF32 defaults, stated
+        if suite == "vip_offline_rl" and isinstance(cfg.get("repr"), dict):  # the VIP table's implicit defaults
+            cfg["repr"] = {**cfg["repr"], **{k: v for k, v in _VIP_DEFAULTS_V3[cfg["repr"].get("kind")].items()
+                                             if k not in cfg["repr"]}}
         cfg["schema"] = 3
         out["config"] = cfg
         out["suite"] = suite
-        digest = config_hash(cfg)
-        out["config_hash"] = digest
-        if isinstance(out.get("runner"), dict) and "config_hash" in out["runner"]:
-            out["runner"]["config_hash"] = digest
+        digest = _rehash(out)
         if isinstance(out.get("weights"), dict) and old_hash != digest:
             out["weights"].setdefault("saved_under_hash", old_hash)
     for key in ("algo", "maze", "task"):
@@ -204,18 +212,6 @@ def _migrate_2_to_3(record: dict) -> dict:
         failure["cause"] = next((c for prefix, c in _FAILURE_PREFIXES_V3 if reason.startswith(prefix)), "run")
         if "KeyboardInterrupt" in str(failure.get("traceback") or "") + reason:  # an interrupt a library turned into
             failure["cause"] = "process"  # its own error: not the run's fault, a plain sweep reruns it
-    if isinstance(out.get("config"), dict) and "precision" not in out["config"]:  # torch's TF32 defaults, stated
-        out["config"]["precision"] = {"matmul_tf32": False, "cudnn_tf32": True}
-        out["config_hash"] = config_hash(out["config"])
-        if isinstance(out.get("runner"), dict) and "config_hash" in out["runner"]:
-            out["runner"]["config_hash"] = out["config_hash"]
-    repr_cfg = (out.get("config") or {}).get("repr")
-    if out.get("suite") == "vip_offline_rl" and isinstance(repr_cfg, dict):  # the VIP table's implicit defaults
-        out["config"]["repr"] = {**repr_cfg, **{k: v for k, v in _VIP_DEFAULTS_V3[repr_cfg.get("kind")].items()
-                                                if k not in repr_cfg}}
-        out["config_hash"] = config_hash(out["config"])
-        if isinstance(out.get("runner"), dict) and "config_hash" in out["runner"]:
-            out["runner"]["config_hash"] = out["config_hash"]
     out["schema"] = 3
     first = [k for k in _ORDER_V3 if k in out]
     return {**{k: out[k] for k in first}, **{k: v for k, v in out.items() if k not in first}}
@@ -240,11 +236,8 @@ def relink_needs(records: dict[str, dict], renamed_hashes: dict[str, str]) -> in
             if not isinstance(needs, dict) or not any(h in renamed_hashes for h in needs.values()):
                 continue
             record["config"]["needs"] = {dep: renamed_hashes.get(h, h) for dep, h in needs.items()}
-            old, new = record["config_hash"], config_hash(record["config"])
-            record["config_hash"] = new
-            if isinstance(record.get("runner"), dict) and "config_hash" in record["runner"]:
-                record["runner"]["config_hash"] = new
-            moved[old] = new
+            old = record["config_hash"]
+            moved[old] = _rehash(record)
             changed += 1
         if not moved:
             return changed

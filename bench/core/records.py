@@ -102,6 +102,26 @@ def rescue_dirs() -> list[Path]:
     return dirs + [Path(tempfile.gettempdir()) / "gcrl-bench-unwritten", Path.home() / ".cache" / "gcrl-bench-unwritten"]
 
 
+def rescue(name: str, write: Callable[[Path], None]) -> Path | None:
+    """``write(target)`` into the first of :func:`rescue_dirs` that takes it (``target`` = that folder / ``name``);
+    where it went, or None when none did. What cannot be written where it belongs goes here instead of being lost."""
+    for folder in rescue_dirs():
+        target = folder / name
+        try:
+            write(target)
+        except OSError:
+            continue
+        return target
+    return None
+
+
+def rescue_name(identity: dict, path: Path) -> str:
+    """A rescued file's name: the run's suite, method and column before its own name, so that two runs' rescued
+    files never share one."""
+    return "-".join([*(str(identity[k]) for k in ("suite", "method", "column") if identity.get(k) is not None),
+                     path.name])
+
+
 def write_record(path: str | os.PathLike, record: dict, beside_existing: bool = True) -> Path:
     """Write a run's record; returns where it went. A failed one never replaces a record already at ``path`` (it
     goes beside it, as ``<name>.failed.json``) unless ``beside_existing`` is False (the runner re-stamping the
@@ -117,16 +137,7 @@ def write_record(path: str | os.PathLike, record: dict, beside_existing: bool = 
         text = json.dumps(record, indent=1, default=str)
         print(f"--- the record of {path} could not be written ({error}); here it is in full:\n{text}\n---",
               file=sys.stderr)
-        kept = None
-        for folder in rescue_dirs():
-            identity = [str(record.get(k)) for k in ("suite", "method", "column") if record.get(k) is not None]
-            target = folder / "-".join([*identity, path.name])  # two runs' rescued records never share a name
-            try:
-                write_json_atomic(target, record)
-            except OSError:
-                continue
-            kept = target
-            break
+        kept = rescue(rescue_name(record, path), lambda target: write_json_atomic(target, record))
         where = f"kept at {kept}" if kept else "printed above only (no rescue folder was writable)"
         raise RecordNotWritten(f"record {path} could not be written ({error}); {where}; move it to {path} "
                                f"once there is room", kept) from error

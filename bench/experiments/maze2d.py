@@ -347,8 +347,7 @@ def save_weights(agent, cfg: dict, dims: tuple[int, int, int], record_path: str 
     ``"weights"`` entry (file name, sha256, dims)."""
     state = {"loss_module": agent.loss_module.state_dict(), "dims": list(dims), "method": cfg["method"],
              "config_hash": config_hash(cfg)}
-    identity = (cfg["suite"], cfg["method"], cfg["column"])
-    return {**artifacts.save_kept_weights(weights_path(record_path), state, identity), "dims": list(dims)}
+    return {**artifacts.save_kept_weights(weights_path(record_path), state, cfg), "dims": list(dims)}
 
 
 PICTURE_EPISODES = 4  # episodes drawn per protocol
@@ -491,13 +490,13 @@ def probe_distance(record_paths: Iterable[str | Path]) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------------------------ backend
-def prepare(specs: list, console) -> None:
-    """Build every dataset the runs need, once, here in the parent (jobs running side by side must not race to
-    build the same dataset)."""
+def prepare(cfgs: list[dict], console) -> None:
+    """Build every dataset the runs of ``cfgs`` need, once, here in the parent (jobs running side by side must not
+    race to build the same dataset)."""
     needed = {}
-    for spec in specs:
-        d = spec.cfg.get("dataset") or {}
-        needed[(spec.column, int(d.get("size")), int(d.get("seed", 0)), d.get("root"))] = None
+    for cfg in cfgs:
+        d = cfg["dataset"]
+        needed[(cfg["column"], int(d["size"]), int(d["seed"]), d["root"])] = None
     for maze, size, seed, root in needed:
         console.print(f"dataset {datasets.dataset_name(maze, size, seed)}: checking / building")
         datasets.ensure(maze, size, seed, root=root, quiet=True)

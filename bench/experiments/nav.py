@@ -275,12 +275,12 @@ def _body(run: Run, quiet: bool) -> None:
 
 
 # ------------------------------------------------------------------------------------------------- runner
-def prepare(specs: list, console) -> None:
-    """Build the data sets the runs need, once, in the parent (jobs side by side must not race)."""
+def prepare(cfgs: list[dict], console) -> None:
+    """Build the data sets the runs of ``cfgs`` need, once, in the parent (jobs side by side must not race)."""
     needed: dict[tuple, set] = {}
-    for spec in specs:
-        d = spec.cfg["data"]
-        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(spec.cfg["column"])
+    for cfg in cfgs:
+        d = cfg["data"]
+        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(cfg["column"])
     for (profile, seed, root), layouts in needed.items():
         ordered = [x for x in LAYOUTS if x in layouts]
         console.print(f"navigation data ({profile}, seed {seed}): checking / building {', '.join(ordered)}")

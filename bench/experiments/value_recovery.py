@@ -200,8 +200,7 @@ def _body(run: Run, quiet: bool) -> None:
     with run.phase("weights"):
         state = {"loss_module": agent.loss_module.state_dict(), "method": cfg["method"],
                  "config_hash": record["config_hash"]}
-        record["weights"] = artifacts.save_kept_weights(run.sibling(".weights.pt"), state,
-                                                        (cfg["suite"], cfg["method"], cfg["column"]))
+        record["weights"] = artifacts.save_kept_weights(run.sibling(".weights.pt"), state, cfg)
     checkpoint.remove()
 
 
@@ -211,9 +210,9 @@ def _rounded(values: np.ndarray) -> list:
 
 
 # ------------------------------------------------------------------------------------------------- runner
-def prepare(specs: list, console) -> None:
-    """Build the datasets the runs need, once, in the parent (jobs side by side must not race)."""
-    needed = {(s.cfg["data"]["profile"], int(s.cfg["data"]["seed"]), s.cfg["data"]["root"]) for s in specs}
+def prepare(cfgs: list[dict], console) -> None:
+    """Build the datasets the runs of ``cfgs`` need, once, in the parent (jobs side by side must not race)."""
+    needed = {(c["data"]["profile"], int(c["data"]["seed"]), c["data"]["root"]) for c in cfgs}
     for profile, seed, root in sorted(needed, key=str):
         console.print(f"dataset {mc_data.dataset_name(profile, seed)}: checking / building")
         mc_data.ensure(profile, seed, root, quiet=True)

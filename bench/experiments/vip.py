@@ -365,12 +365,13 @@ def _body(run: Run, quiet: bool) -> None:
 
 
 # ------------------------------------------------------------------------------------------------- runner
-def prepare(specs: list, console) -> None:
-    """Build the demo sets and the corpus the runs need, once, in the parent (jobs side by side must not race)."""
+def prepare(cfgs: list[dict], console) -> None:
+    """Build the demo sets and the corpus the runs of ``cfgs`` need, once, in the parent (jobs side by side must not
+    race)."""
     needed: dict[tuple, set] = {}
-    for spec in specs:
-        d = spec.cfg["data"]
-        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(spec.cfg["column"])
+    for cfg in cfgs:
+        d = cfg["data"]
+        needed.setdefault((d["profile"], int(d["seed"]), d["root"]), set()).add(cfg["column"])
     for (profile, seed, root), tasks in needed.items():
         ordered = tuple(t for t in vip_data.TASK_NAMES if t in tasks)
         console.print(f"VIP data ({profile}, seed {seed}): checking / building the demos of {', '.join(ordered)} "

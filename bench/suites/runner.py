@@ -194,7 +194,7 @@ DEFAULT_BACKEND = "bench.experiments.maze2d"
 class Backend:
     """The pieces the runner calls (tests swap in fakes). An experiment module is a backend: it defines ``SUITE``,
     ``DIFFERENCES`` (its setting's rows), ``resolve(method, column, profile, seed, overrides) -> cfg``,
-    ``run(cfg, record_path, quiet) -> record`` and ``prepare(specs, console)`` (build the data the runs need); which
+    ``run(cfg, record_path, quiet) -> record`` and ``prepare(cfgs, console)`` (build the data the runs need); which
     methods it serves and their deviation rows come from the registry (docs/interfaces.md)."""
 
     resolve: Callable[..., dict]
@@ -334,10 +334,13 @@ def schedule_weight(method: dict) -> float:
     return float(weight)
 
 
-def past_run_times(spec: RunSpec) -> list[float]:
+def past_run_times(spec: RunSpec, seen: dict | None = None) -> list[float]:
     """``wall_time_s`` of every finished record of ``spec``'s method, column and profile (any seed; the copies a
-    fresh sweep moved aside count too): what the estimate goes by."""
+    fresh sweep moved aside count too): what the estimate goes by. ``seen``: the answers of one planning pass, by
+    folder and profile (every seed of a method shares them: read once)."""
     folder = Path(spec.record_path).parent
+    if seen is not None and (folder, spec.profile) in seen:
+        return seen[(folder, spec.profile)]
     times = []
     for path in sorted(folder.glob(f"{spec.profile}-seed*.json*")):
         try:
@@ -346,6 +349,8 @@ def past_run_times(spec: RunSpec) -> list[float]:
             continue
         if isinstance(record, dict) and record.get("status") == "ok" and record.get("wall_time_s"):
             times.append(float(record["wall_time_s"]))
+    if seen is not None:
+        seen[(folder, spec.profile)] = times
     return times
 
 
@@ -353,9 +358,9 @@ def estimate(queue: list[RunSpec], jobs: int) -> tuple[float | None, str]:
     """The sweep's expected wall time before it starts, in seconds (None: nothing to go by) and as a line: each run at
     the median of its method's finished records in the same column and profile, started in queue order on ``jobs``
     workers (runs side by side may slow each other; dependencies are not waited for)."""
-    known, unknown, workers = 0, [], [0.0] * max(1, jobs)
+    known, unknown, workers, seen = 0, [], [0.0] * max(1, jobs), {}
     for spec in queue:
-        times = past_run_times(spec)
+        times = past_run_times(spec, seen)
         if not times:
             unknown.append(spec.key)
             continue
@@ -403,11 +408,11 @@ def dry_run_table(plan: Plan, profile: str, results_dir: str | os.PathLike, jobs
     projections, source = paper_projections(results_dir)
     lines = [f"dry run: {len(plan.specs)} runs planned at profile {profile}; nothing is built, run, moved or written",
              "| method | runs | done | to run | per run | from |", "|---|---|---|---|---|---|"]
-    total_h, unknown = 0.0, 0
+    total_h, unknown, seen = 0.0, 0, {}
     for method in dict.fromkeys(s.method for s in plan.specs):
         specs = [s for s in plan.specs if s.method == method]
         todo = [s for s in specs if classify_record(s.record_path, s.config_hash)[0] != "ok"]
-        times = [statistics.median(t) for s in todo if (t := past_run_times(s))]
+        times = [statistics.median(t) for s in todo if (t := past_run_times(s, seen))]
         update = PROJECTED_UPDATE.get(method, f"{method} update")
         if times:
             per_run_h, origin = statistics.median(times) / 3600, "finished records"
@@ -696,7 +701,7 @@ def sweep(suite_name: str, profile: str, seeds: list[int] | str | int | None = N
                            what="--results-dir: folder")
         except OSError as error:
             raise UsageError(f"{error} ({len(todo)} runs to run)") from None
-        backend.prepare(todo, console)
+        backend.prepare([spec.cfg for spec in todo], console)
         folder = Path(results_dir) / "scratch" / "submitit" / suite["name"]
         results = []
         try:
